@@ -1,0 +1,6 @@
+//! Agents: what produces trajectories. For now the sanity baselines of
+//! `flexvln baseline`; the FlexVLN agent itself runs as actors (see [`crate::actors`]).
+
+pub mod baseline;
+
+pub use baseline::{BaselineAgent, BaselineError};

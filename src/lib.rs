@@ -1,0 +1,26 @@
+//! flexvln: run and evaluate the FlexVLN agent for Vision-and-Language Navigation.
+//!
+//! # Layout
+//!
+//! - [`datadir`]: where the annotation data lives (`--data-dir`, `FLEXVLN_DATA`, ...).
+//! - [`data`]: `flexvln data fetch|check`: download the public annotations from upstream,
+//!   verify them against the SHA-256 sums kept in the repo, report what is missing.
+//! - [`env`]: the *environment*: a scan's navigation graph ([`env::NavGraph`]), all-pairs
+//!   shortest paths, Matterport3D-simulator geometry and the paper's action phrases.
+//! - [`benchmark`]: the *benchmark*: datasets loaded into one [`benchmark::Episode`] type,
+//!   the official metrics per episode and their aggregation, submission files and scoring.
+//! - [`agent`]: agents that produce trajectories; for now the sanity baselines
+//!   (shortest-path oracle, seeded random walk).
+//! - [`actors`]: the supervised actix actors of the pipeline (pulled in from `actors/`).
+//!
+//! Environment, agent and benchmark are kept apart as in habitat-lab: an agent never reads
+//! the ground truth except through the oracle baseline, and metrics never run an agent.
+
+pub mod agent;
+pub mod benchmark;
+pub mod data;
+pub mod datadir;
+pub mod env;
+
+#[path = "../actors/mod.rs"]
+pub mod actors;
