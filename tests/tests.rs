@@ -1,1 +1,10 @@
+//! The integration-test binary (one binary, one module per area, as in ripgrep).
 
+mod support;
+
+mod cli;
+mod datasets;
+mod env;
+mod metrics;
+mod official;
+mod data_fetch;

@@ -66,11 +66,13 @@ pub fn describe_move(turn_rad: f64, dz_m: f64) -> MoveDirection {
     if dz_m < -STAIRS_THRESHOLD_M {
         return MoveDirection::GoDownstairs;
     }
-    let turn = super::geometry::wrap_pi(turn_rad).to_degrees();
+    // Compare in radians so that a turn given as `30f64.to_radians()` sits exactly on the
+    // boundary (a round trip through degrees would land a hair below it).
+    let turn = super::geometry::wrap_pi(turn_rad);
     let mag = turn.abs();
-    if mag < FORWARD_MAX_DEG {
+    if mag < FORWARD_MAX_DEG.to_radians() {
         MoveDirection::GoForward
-    } else if mag <= TURN_MAX_DEG {
+    } else if mag <= TURN_MAX_DEG.to_radians() {
         if turn > 0.0 {
             MoveDirection::TurnRight
         } else {

@@ -1,0 +1,96 @@
+//! Helpers shared by the test modules.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The read-only reference data (`FLEXVLN_TEST_SHARED`, else `../shared/data`), or `None`
+/// with a printed notice when it is absent. In CI it must be present.
+pub fn shared_data() -> Option<PathBuf> {
+    let p = std::env::var_os("FLEXVLN_TEST_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+    if p.join("connectivity").is_dir() {
+        Some(p)
+    } else {
+        assert!(std::env::var_os("CI").is_none(), "CI must provide the shared data at {}", p.display());
+        eprintln!("skipping: no shared data at {}", p.display());
+        None
+    }
+}
+
+/// Run the real `flexvln` binary.
+pub fn flexvln(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_flexvln"))
+        .args(args)
+        .env_remove("FLEXVLN_DATA")
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("spawn flexvln")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// One viewpoint of a synthetic connectivity file.
+pub struct Vp {
+    pub id: &'static str,
+    pub xyz: [f64; 3],
+    pub included: bool,
+    pub height: f64,
+}
+
+pub fn vp(id: &'static str, x: f64, y: f64, z: f64) -> Vp {
+    Vp { id, xyz: [x, y, z], included: true, height: 1.5 }
+}
+
+/// Write `<dir>/connectivity/<scan>_connectivity.json` with the given undirected edges
+/// (only `a`'s `unobstructed` entry is set, so the loader must symmetrise).
+pub fn write_graph(dir: &Path, scan: &str, vps: &[Vp], edges: &[(&str, &str)]) -> PathBuf {
+    let idx = |id: &str| vps.iter().position(|v| v.id == id).expect("known vp");
+    let mut recs = Vec::new();
+    for v in vps {
+        let mut unob = vec![false; vps.len()];
+        for (a, b) in edges {
+            if *a == v.id {
+                unob[idx(b)] = true;
+            }
+        }
+        let [x, y, z] = v.xyz;
+        recs.push(serde_json::json!({
+            "image_id": v.id,
+            "pose": [1, 0, 0, x, 0, 1, 0, y, 0, 0, 1, z, 0, 0, 0, 1],
+            "included": v.included,
+            "visible": unob.clone(),
+            "unobstructed": unob,
+            "height": v.height,
+        }));
+    }
+    let conn = dir.join("connectivity");
+    std::fs::create_dir_all(&conn).unwrap();
+    let path = conn.join(format!("{scan}_connectivity.json"));
+    std::fs::write(&path, serde_json::to_vec(&recs).unwrap()).unwrap();
+    path
+}
+
+/// A small scan used across modules:
+///
+/// ```text
+///   a(0,0) --3-- b(3,0) --4-- c(3,4)        e(0,10) isolated
+///     \_____________5_______/               x excluded (edges to a, c ignored)
+///                    c --1-- d(3,5,+1.0 z: upstairs)
+/// ```
+pub fn toy_scan(dir: &Path) -> PathBuf {
+    let mut x = vp("x", 1.0, 1.0, 0.0);
+    x.included = false;
+    write_graph(
+        dir,
+        "toy",
+        &[vp("a", 0.0, 0.0, 0.0), vp("b", 3.0, 0.0, 0.0), vp("c", 3.0, 4.0, 0.0), vp("d", 3.0, 5.0, 1.0), vp("e", 0.0, 10.0, 0.0), x],
+        &[("a", "b"), ("b", "c"), ("c", "a"), ("c", "d"), ("x", "a"), ("c", "x")],
+    )
+}
