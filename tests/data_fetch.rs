@@ -21,11 +21,19 @@ use flexvln::datadir::DataRoot;
 fn shared_root() -> Option<PathBuf> {
     let p = std::env::var_os("FLEXVLN_TEST_SHARED")
         .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("shared").join("data"));
+        .unwrap_or_else(|| {
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("..")
+                .join("shared")
+                .join("data")
+        });
     if p.join("cvdn").join("NDH_val_seen.json").is_file() {
         Some(p)
     } else {
-        eprintln!("data_fetch: shared data not found at {} (set FLEXVLN_TEST_SHARED); skipping", p.display());
+        eprintln!(
+            "data_fetch: shared data not found at {} (set FLEXVLN_TEST_SHARED); skipping",
+            p.display()
+        );
         None
     }
 }
@@ -60,6 +68,7 @@ struct Faults {
     drop_first: HashMap<String, usize>,
     fail_first: HashMap<String, usize>,
     replace: HashMap<String, Vec<u8>>,
+    not_found: HashSet<String>,
 }
 
 struct State {
@@ -79,8 +88,15 @@ fn manifest() -> &'static Manifest {
 
 /// URL path of a manifest file (`/{repo}/{commit}/{upstream}`).
 fn url_path(local: &str) -> String {
-    let e = manifest().get(local).unwrap_or_else(|| panic!("{local} not in manifest"));
-    format!("/{}/{}/{}", e.repo.as_ref().unwrap(), e.commit.as_ref().unwrap(), e.upstream.as_ref().unwrap())
+    let e = manifest()
+        .get(local)
+        .unwrap_or_else(|| panic!("{local} not in manifest"));
+    format!(
+        "/{}/{}/{}",
+        e.repo.as_ref().unwrap(),
+        e.commit.as_ref().unwrap(),
+        e.upstream.as_ref().unwrap()
+    )
 }
 
 fn bbox_url_path(scan: &str, vp: &str) -> String {
@@ -103,17 +119,25 @@ impl Mirror {
         }
         if with_bboxes {
             let text = std::fs::read_to_string(shared.join("reverie/BBoxes.json")).unwrap();
-            let merged: serde_json::Map<String, serde_json::Value> = serde_json::from_str(&text).unwrap();
+            let merged: serde_json::Map<String, serde_json::Value> =
+                serde_json::from_str(&text).unwrap();
             for (key, inner) in merged {
                 let (scan, vp) = key.split_once('_').unwrap();
                 let mut one = serde_json::Map::new();
                 one.insert(vp.to_string(), inner);
                 // upstream files are pretty-printed with indent 2
                 let body = serde_json::to_string_pretty(&serde_json::Value::Object(one)).unwrap();
-                routes.insert(bbox_url_path(scan, vp), Source::Bytes(Arc::new(body.into_bytes())));
+                routes.insert(
+                    bbox_url_path(scan, vp),
+                    Source::Bytes(Arc::new(body.into_bytes())),
+                );
             }
         }
-        let state = Arc::new(State { routes, faults: Mutex::new(Faults::default()), log: Mutex::new(Vec::new()) });
+        let state = Arc::new(State {
+            routes,
+            faults: Mutex::new(Faults::default()),
+            log: Mutex::new(Vec::new()),
+        });
         let listener = TcpListener::bind("127.0.0.1:0").unwrap();
         let base = format!("http://{}", listener.local_addr().unwrap());
         let st = state.clone();
@@ -138,7 +162,10 @@ impl Mirror {
     }
 
     fn requests_for(&self, path: &str) -> Vec<Req> {
-        self.requests().into_iter().filter(|r| r.path == path).collect()
+        self.requests()
+            .into_iter()
+            .filter(|r| r.path == path)
+            .collect()
     }
 
     fn clear_log(&self) {
@@ -185,7 +212,10 @@ fn serve_conn(stream: TcpStream, st: &State) -> std::io::Result<()> {
                 }
             }
         }
-        st.log.lock().unwrap().push(Req { path: path.clone(), range: range.clone() });
+        st.log.lock().unwrap().push(Req {
+            path: path.clone(),
+            range: range.clone(),
+        });
 
         let (drop_now, fail_now, corrupt, replacement) = {
             let mut f = st.faults.lock().unwrap();
@@ -203,14 +233,21 @@ fn serve_conn(stream: TcpStream, st: &State) -> std::io::Result<()> {
                 }
                 _ => false,
             };
-            (drop_now, fail_now, f.corrupt.contains(&path), f.replace.get(&path).cloned())
+            let replacement = if f.not_found.contains(&path) {
+                None
+            } else {
+                f.replace.get(&path).cloned()
+            };
+            (drop_now, fail_now, f.corrupt.contains(&path), replacement)
         };
+        let gone = st.faults.lock().unwrap().not_found.contains(&path);
         if fail_now {
             out.write_all(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\n\r\n")?;
             continue;
         }
         let data: Option<Vec<u8>> = match replacement {
             Some(r) => Some(r),
+            None if gone => None,
             None => match st.routes.get(&path) {
                 Some(Source::File(p)) => std::fs::read(p).ok(),
                 Some(Source::Bytes(b)) => Some(b.as_ref().clone()),
@@ -244,7 +281,10 @@ fn serve_conn(stream: TcpStream, st: &State) -> std::io::Result<()> {
                 );
                 (h, &data[s..])
             }
-            None => (format!("HTTP/1.1 200 OK\r\nContent-Length: {len}\r\n\r\n"), &data[..]),
+            None => (
+                format!("HTTP/1.1 200 OK\r\nContent-Length: {len}\r\n\r\n"),
+                &data[..],
+            ),
         };
         out.write_all(head.as_bytes())?;
         if drop_now {
@@ -269,7 +309,9 @@ fn assert_same_as_shared(shared: &Path, dest: &Path, rel: &str) {
 
 fn files_under(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
-    let Ok(rd) = std::fs::read_dir(dir) else { return out };
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return out;
+    };
     for e in rd.flatten() {
         let p = e.path();
         if p.is_dir() {
@@ -282,7 +324,10 @@ fn files_under(dir: &Path) -> Vec<PathBuf> {
 }
 
 fn no_part_files(dir: &Path) {
-    let parts: Vec<_> = files_under(dir).into_iter().filter(|p| p.to_string_lossy().contains(".part")).collect();
+    let parts: Vec<_> = files_under(dir)
+        .into_iter()
+        .filter(|p| p.to_string_lossy().contains(".part"))
+        .collect();
     assert!(parts.is_empty(), "left-over partial files: {parts:?}");
 }
 
@@ -318,8 +363,14 @@ fn fetch_small_groups_then_refetch_is_a_no_op() {
         assert_same_as_shared(&shared, tmp.path(), rel);
     }
     // local-only files are reported, not fetched
-    assert!(report.notes.iter().any(|n| n.contains("mp3d_meta/mp3d_region_label_codes.json")));
-    assert!(!tmp.path().join("mp3d_meta/mp3d_region_label_codes.json").exists());
+    assert!(report
+        .notes
+        .iter()
+        .any(|n| n.contains("mp3d_meta/mp3d_region_label_codes.json")));
+    assert!(!tmp
+        .path()
+        .join("mp3d_meta/mp3d_region_label_codes.json")
+        .exists());
     no_part_files(tmp.path());
     assert_eq!(mirror.requests().len(), 8, "one request per file");
     assert_eq!(report.requests, 8);
@@ -336,7 +387,9 @@ fn fetch_small_groups_then_refetch_is_a_no_op() {
     // and check agrees (local-only files are absent but not required)
     let rep = check(&DataRoot::at(tmp.path()), Some(&groups));
     assert!(rep.is_ok(), "{rep}");
-    let local = rep.file("mp3d_meta/region_labels_mp_region_classification.json").unwrap();
+    let local = rep
+        .file("mp3d_meta/region_labels_mp_region_classification.json")
+        .unwrap();
     assert_eq!(local.status, FileStatus::Missing);
     assert!(!local.required);
 }
@@ -357,16 +410,30 @@ fn dropped_connection_is_resumed_with_range_and_5xx_retried() {
     assert_same_as_shared(&shared, tmp.path(), "cvdn/scans_dialog.txt");
     no_part_files(tmp.path());
 
-    let len = std::fs::metadata(shared.join("cvdn/NDH_val_unseen.json")).unwrap().len() as usize;
+    let len = std::fs::metadata(shared.join("cvdn/NDH_val_unseen.json"))
+        .unwrap()
+        .len() as usize;
     let first_cut = len / 2;
     let second_cut = first_cut + (len - first_cut) / 2;
-    let reqs: Vec<Option<String>> = mirror.requests_for(&big).into_iter().map(|r| r.range).collect();
+    let reqs: Vec<Option<String>> = mirror
+        .requests_for(&big)
+        .into_iter()
+        .map(|r| r.range)
+        .collect();
     assert_eq!(
         reqs,
-        vec![None, Some(format!("bytes={first_cut}-")), Some(format!("bytes={second_cut}-"))],
+        vec![
+            None,
+            Some(format!("bytes={first_cut}-")),
+            Some(format!("bytes={second_cut}-"))
+        ],
         "resumed from the bytes already received"
     );
-    assert_eq!(mirror.requests_for(&small).len(), 3, "two 503s then success");
+    assert_eq!(
+        mirror.requests_for(&small).len(),
+        3,
+        "two 503s then success"
+    );
     // bytes received: no byte of the big file was downloaded twice
     let other: u64 = ["cvdn/NDH_val_seen.json", "cvdn/scans_dialog.txt"]
         .iter()
@@ -390,11 +457,20 @@ fn retries_are_bounded_and_partial_download_kept_for_resume() {
     let f = &report.failed[0];
     assert_eq!(f.path, "cvdn/NDH_val_seen.json");
     assert!(f.url.ends_with(&p), "{}", f.url);
-    assert!(f.reason.contains("gave up after 3 attempts"), "{}", f.reason);
+    assert!(
+        f.reason.contains("gave up after 3 attempts"),
+        "{}",
+        f.reason
+    );
     assert_eq!(mirror.requests_for(&p).len(), 3);
-    assert!(!tmp.path().join("cvdn/NDH_val_seen.json").exists(), "nothing at the final path");
+    assert!(
+        !tmp.path().join("cvdn/NDH_val_seen.json").exists(),
+        "nothing at the final path"
+    );
     let part = tmp.path().join("cvdn/NDH_val_seen.json.part");
-    let kept = std::fs::metadata(&part).expect(".part kept for resume").len();
+    let kept = std::fs::metadata(&part)
+        .expect(".part kept for resume")
+        .len();
     assert!(kept > 0);
 
     // Next run (server healthy) resumes from the .part with a Range request.
@@ -405,7 +481,10 @@ fn retries_are_bounded_and_partial_download_kept_for_resume() {
     assert_eq!(report.fetched, vec!["cvdn/NDH_val_seen.json".to_string()]);
     let reqs = mirror.requests_for(&p);
     assert_eq!(reqs.len(), 1);
-    assert_eq!(reqs[0].range.as_deref(), Some(format!("bytes={kept}-").as_str()));
+    assert_eq!(
+        reqs[0].range.as_deref(),
+        Some(format!("bytes={kept}-").as_str())
+    );
     assert_same_as_shared(&shared, tmp.path(), "cvdn/NDH_val_seen.json");
     no_part_files(tmp.path());
 }
@@ -424,24 +503,45 @@ fn corrupt_file_is_reported_and_not_placed() {
     let f = &report.failed[0];
     assert_eq!(f.path, "r2r/R2R_val_seen.json");
     assert_eq!(f.url, format!("{}{bad}", mirror.base));
-    assert!(f.reason.contains("corrupt") && f.reason.contains("sha256"), "{}", f.reason);
-    assert_eq!(mirror.requests_for(&bad).len(), 2, "retried once from scratch");
+    assert!(
+        f.reason.contains("corrupt") && f.reason.contains("sha256"),
+        "{}",
+        f.reason
+    );
+    assert_eq!(
+        mirror.requests_for(&bad).len(),
+        2,
+        "retried once from scratch"
+    );
     assert!(mirror.requests_for(&bad).iter().all(|r| r.range.is_none()));
     assert!(!tmp.path().join("r2r/R2R_val_seen.json").exists());
     assert!(!tmp.path().join("r2r/R2R_val_seen.json.part").exists());
-    for rel in ["r2r/R2R_train.json", "r2r/R2R_val_unseen.json", "r2r/R2R_test.json"] {
+    for rel in [
+        "r2r/R2R_train.json",
+        "r2r/R2R_val_unseen.json",
+        "r2r/R2R_test.json",
+    ] {
         assert_same_as_shared(&shared, tmp.path(), rel);
     }
     assert_eq!(report.fetched.len(), 3);
     let text = report.to_string();
-    assert!(text.contains("1 failed") && text.contains("FAILED r2r/R2R_val_seen.json"), "{text}");
+    assert!(
+        text.contains("1 failed") && text.contains("FAILED r2r/R2R_val_seen.json"),
+        "{text}"
+    );
 
     // An existing file with the wrong contents is replaced (atomically) by a good one.
     mirror.faults().corrupt.clear();
     std::fs::write(tmp.path().join("r2r/R2R_test.json"), b"[]").unwrap();
     let report = fetch(&mirror.options(tmp.path(), &[Group::R2r])).unwrap();
     assert!(report.is_success(), "{report}");
-    assert_eq!(report.fetched, vec!["r2r/R2R_test.json".to_string(), "r2r/R2R_val_seen.json".to_string()]);
+    assert_eq!(
+        report.fetched,
+        vec![
+            "r2r/R2R_test.json".to_string(),
+            "r2r/R2R_val_seen.json".to_string()
+        ]
+    );
     assert_same_as_shared(&shared, tmp.path(), "r2r/R2R_test.json");
     assert_same_as_shared(&shared, tmp.path(), "r2r/R2R_val_seen.json");
 }
@@ -457,8 +557,14 @@ fn check_reports_ok_missing_corrupt_and_soon() {
     }
     let rep = check(&root, Some(&[Group::Cvdn]));
     assert!(!rep.is_ok());
-    assert_eq!(rep.file("cvdn/NDH_val_seen.json").unwrap().status, FileStatus::Ok);
-    assert_eq!(rep.file("cvdn/scans_dialog.txt").unwrap().status, FileStatus::Missing);
+    assert_eq!(
+        rep.file("cvdn/NDH_val_seen.json").unwrap().status,
+        FileStatus::Ok
+    );
+    assert_eq!(
+        rep.file("cvdn/scans_dialog.txt").unwrap().status,
+        FileStatus::Missing
+    );
     assert_eq!(rep.groups.len(), 1);
 
     // flip one byte: same size, different sum
@@ -466,15 +572,28 @@ fn check_reports_ok_missing_corrupt_and_soon() {
     let mut bytes = std::fs::read(&p).unwrap();
     bytes[1000] ^= 0x01;
     std::fs::write(&p, &bytes).unwrap();
-    std::fs::copy(shared.join("cvdn/scans_dialog.txt"), tmp.path().join("cvdn/scans_dialog.txt")).unwrap();
+    std::fs::copy(
+        shared.join("cvdn/scans_dialog.txt"),
+        tmp.path().join("cvdn/scans_dialog.txt"),
+    )
+    .unwrap();
     let rep = check(&root, Some(&[Group::Cvdn]));
     assert!(!rep.is_ok());
     let c = rep.file("cvdn/NDH_val_seen.json").unwrap();
-    assert!(matches!(&c.status, FileStatus::Corrupt { reason } if reason.contains("sha256")), "{c:?}");
-    assert_eq!(rep.file("cvdn/scans_dialog.txt").unwrap().status, FileStatus::Ok);
+    assert!(
+        matches!(&c.status, FileStatus::Corrupt { reason } if reason.contains("sha256")),
+        "{c:?}"
+    );
+    assert_eq!(
+        rep.file("cvdn/scans_dialog.txt").unwrap().status,
+        FileStatus::Ok
+    );
     assert_eq!(rep.failures().count(), 1);
     let table = rep.to_string();
-    assert!(table.contains("cvdn/NDH_val_seen.json") && table.contains("corrupt"), "{table}");
+    assert!(
+        table.contains("cvdn/NDH_val_seen.json") && table.contains("corrupt"),
+        "{table}"
+    );
     let j = rep.to_json();
     assert_eq!(j["ok"], false);
     assert_eq!(j["groups"][0]["group"], "cvdn");
@@ -492,20 +611,31 @@ fn check_reports_ok_missing_corrupt_and_soon() {
     assert!(check(&root, Some(&[Group::Soon])).is_ok());
     std::fs::create_dir_all(root.soon_dir()).unwrap();
     let c = serde_json::json!({"heading": 0.5, "elevation": 0.1});
-    let item = serde_json::json!({"scan": "s", "path": ["a", "b"], "bboxes": [{"image_id": "b",
+    let item = serde_json::json!({"scan": "s", "path": ["a", "b"], "instructions": ["find the chair"], "bboxes": [{"image_id": "b",
         "target": {"center": c, "left_top": c, "right_top": c, "right_bottom": c, "left_bottom": c}}]});
-    std::fs::write(root.soon_dir().join("val_unseen_house.jsonl"), format!("{item}\n{item}\n")).unwrap();
+    std::fs::write(
+        root.soon_dir().join("val_unseen_house.jsonl"),
+        format!("{item}\n{item}\n"),
+    )
+    .unwrap();
     let rep = check(&root, Some(&[Group::Soon]));
     assert!(rep.is_ok(), "{rep}");
-    assert_eq!(rep.file("soon/val_unseen_house.jsonl").unwrap().status, FileStatus::Ok);
+    assert_eq!(
+        rep.file("soon/val_unseen_house.jsonl").unwrap().status,
+        FileStatus::Ok
+    );
     let mut broken = item.clone();
     broken["path"] = serde_json::json!("a");
-    std::fs::write(root.soon_dir().join("test.json"), serde_json::to_string(&vec![item, broken]).unwrap()).unwrap();
+    std::fs::write(
+        root.soon_dir().join("test.json"),
+        serde_json::to_string(&vec![item, broken]).unwrap(),
+    )
+    .unwrap();
     let rep = check(&root, Some(&[Group::Soon]));
     assert!(!rep.is_ok());
     let f = rep.file("soon/test.json").unwrap();
     assert!(
-        matches!(&f.status, FileStatus::Invalid { reason } if reason.contains("test.json") && reason.contains("record 1") && reason.contains("'path'")),
+        matches!(&f.status, FileStatus::Invalid { reason } if reason.contains("test.json") && reason.contains("record 1") && reason.contains("`path`")),
         "{f:?}"
     );
 }
@@ -522,28 +652,48 @@ fn reverie_bbox_merge_reproduces_bboxes_json() {
     };
     // One per-viewpoint file is wrong upstream (wrong key): the merge fails, naming it.
     let merged: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(shared.join("reverie/BBoxes.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(shared.join("reverie/BBoxes.json")).unwrap())
+            .unwrap();
     let total = merged.len();
     assert_eq!(total, 10_567);
     let key = merged.keys().nth(1234).unwrap().clone();
     drop(merged);
     let (scan, vp) = key.split_once('_').unwrap();
     let bad = bbox_url_path(scan, vp);
-    mirror.faults().replace.insert(bad.clone(), br#"{"someOtherViewpoint": {}}"#.to_vec());
+    mirror
+        .faults()
+        .replace
+        .insert(bad.clone(), br#"{"someOtherViewpoint": {}}"#.to_vec());
 
     let report = fetch(&opts).unwrap();
     assert!(!report.is_success());
-    assert!(report.notes.iter().any(|n| n.contains("connectivity")), "{:?}", report.notes);
-    let vp_fail = report.failed.iter().find(|f| f.url.ends_with(&bad)).unwrap_or_else(|| panic!("{report}"));
+    assert!(
+        report.notes.iter().any(|n| n.contains("connectivity")),
+        "{:?}",
+        report.notes
+    );
+    let vp_fail = report
+        .failed
+        .iter()
+        .find(|f| f.url.ends_with(&bad))
+        .unwrap_or_else(|| panic!("{report}"));
     assert!(vp_fail.path.contains(&format!("{key}.json")), "{vp_fail:?}");
     assert!(vp_fail.reason.contains(vp), "{vp_fail:?}");
-    assert_eq!(report.failed.len(), 2, "the merged file and the one per-viewpoint file: {report}");
+    assert_eq!(
+        report.failed.len(),
+        2,
+        "the merged file and the one per-viewpoint file: {report}"
+    );
     assert!(!tmp.path().join("reverie/BBoxes.json").exists());
     // connectivity and the other REVERIE files are in place
     for rel in fetchable_paths(&[Group::Connectivity, Group::Reverie]) {
         assert_same_as_shared(&shared, tmp.path(), &rel);
     }
-    let bbox_requests = mirror.requests().iter().filter(|r| r.path.contains("/BBox/")).count();
+    let bbox_requests = mirror
+        .requests()
+        .iter()
+        .filter(|r| r.path.contains("/BBox/"))
+        .count();
     assert_eq!(bbox_requests, total);
 
     // Fixed upstream: the next run downloads only the missing per-viewpoint file.
@@ -553,12 +703,22 @@ fn reverie_bbox_merge_reproduces_bboxes_json() {
     assert!(report.is_success(), "{report}");
     assert_eq!(report.fetched, vec!["reverie/BBoxes.json".to_string()]);
     let reqs = mirror.requests();
-    assert_eq!(reqs.len(), 1, "only the missing per-viewpoint file: {reqs:?}");
+    assert_eq!(
+        reqs.len(),
+        1,
+        "only the missing per-viewpoint file: {reqs:?}"
+    );
     assert_eq!(reqs[0].path, bad);
     assert_same_as_shared(&shared, tmp.path(), "reverie/BBoxes.json");
-    assert!(!tmp.path().join("reverie/BBox.part").exists(), "per-viewpoint cache removed");
+    assert!(
+        !tmp.path().join("reverie/BBox.part").exists(),
+        "per-viewpoint cache removed"
+    );
     no_part_files(tmp.path());
-    let rep = check(&DataRoot::at(tmp.path()), Some(&[Group::Connectivity, Group::Reverie]));
+    let rep = check(
+        &DataRoot::at(tmp.path()),
+        Some(&[Group::Connectivity, Group::Reverie]),
+    );
     assert!(rep.is_ok(), "{rep}");
 }
 
@@ -579,22 +739,53 @@ fn binary_fetch_and_check_end_to_end() {
             .env_remove("FLEXVLN_DATA")
             .output()
             .unwrap();
-        (out.status, String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+        (
+            out.status,
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
     };
-    let (status, stdout, stderr) =
-        run(&["data", "fetch", "--only", "mp3d_meta,cvdn", "--base-url", &mirror.base, "--quiet"]);
-    assert!(!status.success(), "corrupt file must fail the run\n{stdout}\n{stderr}");
-    assert!(stdout.contains("FAILED mp3d_meta/mpcat40.tsv") && stdout.contains("corrupt"), "{stdout}");
-    assert!(stdout.contains("7 fetched") && stdout.contains("1 failed"), "{stdout}");
+    let (status, stdout, stderr) = run(&[
+        "data",
+        "fetch",
+        "--only",
+        "mp3d_meta,cvdn",
+        "--base-url",
+        &mirror.base,
+        "--quiet",
+    ]);
+    assert!(
+        !status.success(),
+        "corrupt file must fail the run\n{stdout}\n{stderr}"
+    );
+    assert!(
+        stdout.contains("FAILED mp3d_meta/mpcat40.tsv") && stdout.contains("corrupt"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("7 fetched") && stdout.contains("1 failed"),
+        "{stdout}"
+    );
     assert!(!tmp.path().join("mp3d_meta/mpcat40.tsv").exists());
 
     let (status, stdout, _) = run(&["data", "check", "--only", "mp3d_meta,cvdn", "--json"]);
     assert!(!status.success());
-    let j: serde_json::Value = serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}: {stdout}"));
+    let j: serde_json::Value =
+        serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}: {stdout}"));
     assert_eq!(j["ok"], false);
-    let files: Vec<&serde_json::Value> =
-        j["groups"].as_array().unwrap().iter().flat_map(|g| g["files"].as_array().unwrap()).collect();
-    let st = |p: &str| files.iter().find(|f| f["path"] == p).map(|f| f["status"].clone()).unwrap();
+    let files: Vec<&serde_json::Value> = j["groups"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|g| g["files"].as_array().unwrap())
+        .collect();
+    let st = |p: &str| {
+        files
+            .iter()
+            .find(|f| f["path"] == p)
+            .map(|f| f["status"].clone())
+            .unwrap()
+    };
     assert_eq!(st("mp3d_meta/mpcat40.tsv"), "missing");
     assert_eq!(st("cvdn/NDH_val_seen.json"), "ok");
 
@@ -609,10 +800,54 @@ fn binary_fetch_and_check_end_to_end() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
-    assert!(stdout.contains("1 fetched, 7 already present, 0 failed"), "{stdout}");
+    assert!(
+        stdout.contains("1 fetched, 7 already present, 0 failed"),
+        "{stdout}"
+    );
     let (status, stdout, _) = run(&["data", "check", "--only", "mp3d_meta,cvdn"]);
     assert!(status.success(), "{stdout}");
     assert!(stdout.contains("all required files present"), "{stdout}");
+}
+
+#[test]
+fn missing_upstream_file_fails_cleanly_and_merge_needs_connectivity() {
+    let shared = shared_or_skip!();
+    let mirror = Mirror::start(&shared, false);
+    let tmp = tempfile::tempdir().unwrap();
+    let gone = url_path("connectivity/17DRP5sb8fy_connectivity.json");
+    mirror.faults().not_found.insert(gone.clone());
+    let report = fetch(&mirror.options(tmp.path(), &[Group::Reverie])).unwrap();
+    assert!(!report.is_success());
+    let paths: Vec<&str> = report.failed.iter().map(|f| f.path.as_str()).collect();
+    assert_eq!(
+        paths,
+        vec![
+            "connectivity/17DRP5sb8fy_connectivity.json",
+            "reverie/BBoxes.json"
+        ],
+        "{report}"
+    );
+    assert!(report.failed[0].reason.contains("404"), "{report}");
+    assert_eq!(mirror.requests_for(&gone).len(), 1, "a 404 is not retried");
+    let merge = &report.failed[1].reason;
+    assert!(
+        merge.contains("17DRP5sb8fy_connectivity.json") && merge.contains("--only connectivity"),
+        "{merge}"
+    );
+    assert!(
+        !mirror.requests().iter().any(|r| r.path.contains("/BBox/")),
+        "no box file requested"
+    );
+    assert!(!tmp
+        .path()
+        .join("connectivity/17DRP5sb8fy_connectivity.json.part")
+        .exists());
+    assert!(!tmp.path().join("reverie/BBoxes.json").exists());
+    assert_same_as_shared(
+        &shared,
+        tmp.path(),
+        "reverie/data_v2/REVERIE_val_unseen.json",
+    );
 }
 
 #[test]
@@ -626,7 +861,13 @@ fn soon_is_not_downloaded_but_explained() {
     assert!(report.is_success(), "{report}");
     assert_eq!(report.requests, 0);
     let text = report.to_string();
-    for needle in ["https://github.com/ZhuFengdaaa/SOON", "val_unseen_house.json", "bert_enc", ".jsonl", "soon"] {
+    for needle in [
+        "https://github.com/ZhuFengdaaa/SOON",
+        "val_unseen_house.json",
+        "bert_enc",
+        ".jsonl",
+        "soon",
+    ] {
         assert!(text.contains(needle), "{needle} missing from: {text}");
     }
     let mut bad = FetchOptions::new(tmp.path());

@@ -38,8 +38,8 @@ pub struct ObjectIndex {
 impl ObjectIndex {
     /// Load `BBoxes.json`.
     pub fn load(path: &Path) -> Result<ObjectIndex, DatasetError> {
-        let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
-        let raw: indexmap_like::Ordered = match serde_json::from_slice(&bytes) {
+        let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, format!("{e} (see `flexvln data check`)")))?;
+        let raw: indexmap_like::Ordered<indexmap_like::Ordered<RawObject>> = match serde_json::from_slice(&bytes) {
             Ok(r) => r,
             Err(e) => return Err(diagnose(path, &bytes, e)),
         };
@@ -102,8 +102,7 @@ mod indexmap_like {
     use std::fmt;
     use std::marker::PhantomData;
 
-    pub struct Ordered<V = Objects>(pub Vec<(String, V)>);
-    pub type Objects = Ordered<super::RawObject>;
+    pub struct Ordered<V>(pub Vec<(String, V)>);
 
     impl<'de, V: Deserialize<'de>> Deserialize<'de> for Ordered<V> {
         fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {

@@ -94,12 +94,18 @@ impl CheckReport {
 
     /// The failing files.
     pub fn failures(&self) -> impl Iterator<Item = &FileCheck> {
-        self.groups.iter().flat_map(|g| g.files.iter()).filter(|f| f.is_failure())
+        self.groups
+            .iter()
+            .flat_map(|g| g.files.iter())
+            .filter(|f| f.is_failure())
     }
 
     /// Look up a file by its relative path.
     pub fn file(&self, path: &str) -> Option<&FileCheck> {
-        self.groups.iter().flat_map(|g| g.files.iter()).find(|f| f.path == path)
+        self.groups
+            .iter()
+            .flat_map(|g| g.files.iter())
+            .find(|f| f.path == path)
     }
 
     /// The report as a JSON object (`flexvln data check --json`).
@@ -108,7 +114,11 @@ impl CheckReport {
             .groups
             .iter()
             .map(|g| {
-                let ok = g.files.iter().filter(|f| f.status == FileStatus::Ok).count();
+                let ok = g
+                    .files
+                    .iter()
+                    .filter(|f| f.status == FileStatus::Ok)
+                    .count();
                 json!({
                     "group": g.group.name(),
                     "ok": !g.files.iter().any(FileCheck::is_failure),
@@ -136,7 +146,12 @@ impl CheckReport {
 
 impl fmt::Display for CheckReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "data root: {} (from {})", self.root.display(), self.root_source)?;
+        writeln!(
+            f,
+            "data root: {} (from {})",
+            self.root.display(),
+            self.root_source
+        )?;
         for e in &self.errors {
             writeln!(f, "error: {e}")?;
         }
@@ -149,9 +164,22 @@ impl fmt::Display for CheckReport {
             .unwrap_or(4)
             .max(4);
         for g in &self.groups {
-            let ok = g.files.iter().filter(|x| x.status == FileStatus::Ok).count();
-            let verdict = if g.files.iter().any(FileCheck::is_failure) { "FAILED" } else { "ok" };
-            writeln!(f, "\n{:<14} {ok}/{} files ok  [{verdict}]", g.group.name(), g.files.len())?;
+            let ok = g
+                .files
+                .iter()
+                .filter(|x| x.status == FileStatus::Ok)
+                .count();
+            let verdict = if g.files.iter().any(FileCheck::is_failure) {
+                "FAILED"
+            } else {
+                "ok"
+            };
+            writeln!(
+                f,
+                "\n{:<14} {ok}/{} files ok  [{verdict}]",
+                g.group.name(),
+                g.files.len()
+            )?;
             // Long groups (connectivity) list only the files that are not ok.
             let terse = g.files.len() > 12;
             let mut hidden = 0;
@@ -164,14 +192,14 @@ impl fmt::Display for CheckReport {
                     (FileStatus::Missing, false) => "absent",
                     (s, _) => s.label(),
                 };
-                write!(f, "  {:<width$}  {:<8}", x.path, label)?;
+                let mut line = format!("  {:<width$}  {:<8}", x.path, label);
                 if let Some(r) = x.status.reason() {
-                    write!(f, "  {r}")?;
+                    line.push_str(&format!("  {r}"));
                 }
                 if let Some(n) = &x.note {
-                    write!(f, "  ({n})")?;
+                    line.push_str(&format!("  ({n})"));
                 }
-                writeln!(f)?;
+                writeln!(f, "{}", line.trim_end())?;
             }
             if hidden > 0 {
                 writeln!(f, "  ... {hidden} more files ok")?;
@@ -232,15 +260,27 @@ pub fn check(root: &DataRoot, only: Option<&[Group]>) -> CheckReport {
                     m.select(Some(std::slice::from_ref(&group)))
                         .map(|e| {
                             let required = e.kind != EntryKind::LocalOnly;
-                            let note = (!required).then(|| "local only: derived, not fetchable".to_string());
+                            let note = (!required)
+                                .then(|| "local only: derived, not fetchable".to_string());
                             let path = e.local_path(root.path());
                             let status = match sum_of(&path) {
                                 Ok(got) if sum_matches(&got, e) => FileStatus::Ok,
-                                Ok(got) => FileStatus::Corrupt { reason: mismatch_reason(&got, e) },
-                                Err(err) if err.kind() == std::io::ErrorKind::NotFound => FileStatus::Missing,
-                                Err(err) => FileStatus::Invalid { reason: format!("{}: {err}", path.display()) },
+                                Ok(got) => FileStatus::Corrupt {
+                                    reason: mismatch_reason(&got, e),
+                                },
+                                Err(err) if err.kind() == std::io::ErrorKind::NotFound => {
+                                    FileStatus::Missing
+                                }
+                                Err(err) => FileStatus::Invalid {
+                                    reason: format!("{}: {err}", path.display()),
+                                },
                             };
-                            FileCheck { path: e.path.clone(), status, required, note }
+                            FileCheck {
+                                path: e.path.clone(),
+                                status,
+                                required,
+                                note,
+                            }
                         })
                         .collect()
                 })
@@ -275,10 +315,20 @@ fn check_soon(root: &DataRoot) -> Vec<FileCheck> {
         .into_iter()
         .map(|n| {
             let (status, note) = match soon::validate_soon_file(&dir.join(&n)) {
-                Ok(k) => (FileStatus::Ok, Some(format!("{k} records"))),
-                Err(e) => (FileStatus::Invalid { reason: e.to_string() }, None),
+                Ok(k) => (FileStatus::Ok, Some(format!("{k} episodes"))),
+                Err(e) => (
+                    FileStatus::Invalid {
+                        reason: e.to_string(),
+                    },
+                    None,
+                ),
             };
-            FileCheck { path: format!("soon/{n}"), status, required: false, note }
+            FileCheck {
+                path: format!("soon/{n}"),
+                status,
+                required: false,
+                note,
+            }
         })
         .collect()
 }

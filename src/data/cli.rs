@@ -3,7 +3,10 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use super::{check, fetch, DataError, FetchOptions, Group, BASE_URL_ENV, DEFAULT_BASE_URL, DEFAULT_CONCURRENCY};
+use super::{
+    check, fetch, DataError, FetchOptions, Group, BASE_URL_ENV, DEFAULT_BASE_URL,
+    DEFAULT_CONCURRENCY,
+};
 use crate::datadir::DataRoot;
 
 /// `flexvln data ...`
@@ -71,7 +74,11 @@ pub fn run(cmd: DataCommand, root: &DataRoot) -> Result<ExitCode, DataError> {
             opts.quiet = a.quiet;
             let report = fetch(&opts)?;
             print!("{report}");
-            Ok(if report.is_success() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+            Ok(if report.is_success() {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
         }
         DataCommand::Check(a) => {
             let only = (!a.only.is_empty()).then_some(a.only);
@@ -83,7 +90,11 @@ pub fn run(cmd: DataCommand, root: &DataRoot) -> Result<ExitCode, DataError> {
             } else {
                 print!("{report}");
             }
-            Ok(if report.is_ok() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+            Ok(if report.is_ok() {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
         }
     }
 }
@@ -102,10 +113,20 @@ mod tests {
     #[test]
     fn parses_flags() {
         let t = Top::try_parse_from([
-            "x", "fetch", "--only", "cvdn,mp3d_meta", "--base-url", "http://127.0.0.1:1", "--concurrency", "4", "-q",
+            "x",
+            "fetch",
+            "--only",
+            "cvdn,mp3d_meta",
+            "--base-url",
+            "http://127.0.0.1:1",
+            "--concurrency",
+            "4",
+            "-q",
         ])
         .unwrap();
-        let DataCommand::Fetch(a) = t.cmd else { panic!("not fetch") };
+        let DataCommand::Fetch(a) = t.cmd else {
+            panic!("not fetch")
+        };
         assert_eq!(a.only, vec![Group::Cvdn, Group::Mp3dMeta]);
         assert_eq!(a.base_url, "http://127.0.0.1:1");
         assert_eq!(a.concurrency, 4);
@@ -113,7 +134,9 @@ mod tests {
         assert!(Top::try_parse_from(["x", "fetch", "--only", "nope"]).is_err());
         assert!(Top::try_parse_from(["x", "fetch", "--concurrency", "0"]).is_err());
         let t = Top::try_parse_from(["x", "check", "--json", "--only", "soon"]).unwrap();
-        let DataCommand::Check(c) = t.cmd else { panic!("not check") };
+        let DataCommand::Check(c) = t.cmd else {
+            panic!("not check")
+        };
         assert!(c.json);
         assert_eq!(c.only, vec![Group::Soon]);
     }

@@ -119,10 +119,15 @@ pub enum DataError {
     Format { path: PathBuf, msg: String },
     #[error("{0}")]
     Setup(String),
+    #[error(transparent)]
+    Dataset(#[from] crate::benchmark::DatasetError),
 }
 
 impl DataError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> DataError {
-        DataError::Io { path: path.into(), source }
+        DataError::Io {
+            path: path.into(),
+            source,
+        }
     }
 }

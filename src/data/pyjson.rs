@@ -85,7 +85,11 @@ pub fn float_repr(f: f64) -> String {
         return "NaN".into();
     }
     if f.is_infinite() {
-        return if f > 0.0 { "Infinity".into() } else { "-Infinity".into() };
+        return if f > 0.0 {
+            "Infinity".into()
+        } else {
+            "-Infinity".into()
+        };
     }
     // Rust's `{:e}` gives the shortest round-trip digits: "-1.2345e-7".
     let sci = format!("{:e}", f);
@@ -106,10 +110,18 @@ pub fn float_repr(f: f64) -> String {
         } else if decpt >= n {
             format!("{}{}.0", digits, "0".repeat((decpt - n) as usize))
         } else {
-            format!("{}.{}", &digits[..decpt as usize], &digits[decpt as usize..])
+            format!(
+                "{}.{}",
+                &digits[..decpt as usize],
+                &digits[decpt as usize..]
+            )
         }
     } else {
-        let m = if n > 1 { format!("{}.{}", &digits[..1], &digits[1..]) } else { digits.clone() };
+        let m = if n > 1 {
+            format!("{}.{}", &digits[..1], &digits[1..])
+        } else {
+            digits.clone()
+        };
         let e = decpt - 1;
         format!("{m}e{}{:02}", if e < 0 { '-' } else { '+' }, e.abs())
     };
@@ -136,7 +148,7 @@ mod tests {
             (0.00001, "1e-05"),
             (1.25e-7, "1.25e-07"),
             (-2.5e100, "-2.5e+100"),
-            (3.141592653589793, "3.141592653589793"),
+            (0.1 + 0.2, "0.30000000000000004"),
             (1e22, "1e+22"),
         ];
         for (f, want) in cases {
