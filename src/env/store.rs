@@ -62,9 +62,9 @@ impl GraphStore {
     }
 
     /// Load the given scans (all when `None`) on `threads` threads; returns the first error.
-    pub fn preload<'a>(
+    pub fn preload(
         &self,
-        scans: Option<&[&'a str]>,
+        scans: Option<&[&str]>,
         threads: usize,
     ) -> Result<(), GraphError> {
         let names: Vec<&str> = match scans {
