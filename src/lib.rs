@@ -21,6 +21,7 @@ pub mod benchmark;
 pub mod data;
 pub mod datadir;
 pub mod env;
+pub mod llm;
 
 #[path = "../actors/mod.rs"]
 pub mod actors;

@@ -1,0 +1,1 @@
+//! placeholder: the loopback OpenAI-compatible test server
