@@ -4,6 +4,11 @@
 //! `#[path = "../actors/mod.rs"] pub mod actors;` in `src/lib.rs` (a separate crate would
 //! depend on the library while the library spawns the actors: a cycle).
 //!
-//! The environment, datasets and metrics that the actors use are in `src/`; the actors
-//! themselves (episode, perception, LLM gateway, verifier, follower models) arrive with the
-//! pipeline work and are not part of this release.
+//! - [`gateway`]: [`gateway::LlmGatewayActor`], the LLM gateway and rate limiter.
+//!
+//! Rules every actor here follows (actix 0.13): a panic never reaches actix (handlers catch
+//! it and stop the actor, so its `Supervisor` restarts it), `restarting()` resets the reused
+//! actor value, and callers use `send()` (which respects the mailbox bound) rather than
+//! `do_send`.
+
+pub mod gateway;

@@ -35,6 +35,90 @@ enum Command {
     Baseline(BaselineArgs),
     /// Print a split's episodes as JSON lines (what the loaders built, e.g. CVDN-target)
     Episodes(EpisodesArgs),
+    /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
+    Llm {
+        #[command(subcommand)]
+        cmd: LlmCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum LlmCommand {
+    /// Send N chat requests through the gateway and report latency, throughput, 429s and cost
+    Bench(BenchArgs),
+    /// Summarise a ledger file (calls, tokens, cost, inference time by role and model)
+    Ledger {
+        /// A ledger.jsonl written by the gateway
+        file: PathBuf,
+        /// Print the summary as JSON
+        #[arg(long)]
+        json: bool,
+    },
+    /// Serve a loopback OpenAI-compatible mock endpoint (for dry runs of configs)
+    MockServer(MockArgs),
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Experiment file whose [llm] section defines the model (else: flags, OpenAI defaults)
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// With --config: the model key to call (default: the only / first one). Without: the
+    /// provider model name
+    #[arg(long)]
+    model: Option<String>,
+    /// Endpoint base URL (default: the config's, else $OPENAI_BASE_URL, else OpenAI)
+    #[arg(long)]
+    base_url: Option<String>,
+    /// Name of the environment variable holding the API key (default: OPENAI_API_KEY for OpenAI)
+    #[arg(long)]
+    api_key_env: Option<String>,
+    /// Requests-per-minute limit (overrides the config)
+    #[arg(long)]
+    rpm: Option<u32>,
+    /// Tokens-per-minute limit (overrides the config)
+    #[arg(long)]
+    tpm: Option<u64>,
+    /// Most calls in flight at the provider (overrides the config)
+    #[arg(long)]
+    max_in_flight: Option<usize>,
+    /// Number of requests
+    #[arg(long)]
+    requests: usize,
+    /// Requests issued concurrently
+    #[arg(long)]
+    concurrency: usize,
+    /// Approximate prompt length in tokens
+    #[arg(long, default_value_t = 100)]
+    prompt_tokens: usize,
+    /// max_tokens of each request
+    #[arg(long)]
+    max_tokens: Option<u32>,
+    /// Write the ledger of the bench calls here
+    #[arg(long, value_name = "FILE")]
+    ledger: Option<PathBuf>,
+    /// Print one JSON object
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct MockArgs {
+    /// Port on 127.0.0.1 (0 = any free port; the URL is printed)
+    #[arg(long, default_value_t = 0)]
+    port: u16,
+    /// Latency added to every reply, in milliseconds
+    #[arg(long, default_value_t = 0)]
+    latency_ms: u64,
+    /// Requests-per-minute the mock enforces with 429 + Retry-After
+    #[arg(long)]
+    rpm: Option<u32>,
+    /// Tokens-per-minute the mock enforces
+    #[arg(long)]
+    tpm: Option<u64>,
+    /// Reply with this content instead of echoing the last user message
+    #[arg(long)]
+    reply: Option<String>,
 }
 
 #[derive(Args)]
@@ -117,6 +201,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Score(args) => score(&root, args),
         Command::Baseline(args) => run_baseline(&root, args),
         Command::Episodes(args) => episodes(&root, args),
+        Command::Llm { cmd } => match cmd {
+            LlmCommand::Bench(args) => llm_bench(args),
+            LlmCommand::Ledger { file, json } => llm_ledger(&file, json),
+            LlmCommand::MockServer(args) => llm_mock(args),
+        },
     }
 }
 
@@ -219,4 +308,114 @@ fn write_output(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
+}
+
+fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
+    use flexvln::llm::config::{CacheMode, LlmConfig, ModelConfig};
+    let (mut llm, key) = match &args.config {
+        Some(path) => {
+            let cfg = flexvln::llm::ExperimentConfig::load(path)?;
+            let key = match &args.model {
+                Some(k) => k.clone(),
+                None => cfg.llm.models.keys().next().cloned().with_context(|| format!("{}: no [llm.models.*] defined", path.display()))?,
+            };
+            anyhow::ensure!(cfg.llm.models.contains_key(&key), "{}: no model key `{key}` in [llm.models]", path.display());
+            (cfg.llm, key)
+        }
+        None => {
+            let mut llm = LlmConfig { models: Default::default(), roles: Default::default(), retry: Default::default(), cache: Default::default(), max_usd: None };
+            let name = args.model.clone().unwrap_or_else(|| "gpt-4o-mini".to_string());
+            llm.models.insert("bench".into(), ModelConfig::new(&name, None));
+            (llm, "bench".to_string())
+        }
+    };
+    let m = llm.models.get_mut(&key).context("model key")?;
+    if let Some(u) = &args.base_url {
+        m.base_url = Some(u.clone());
+    }
+    if let Some(k) = &args.api_key_env {
+        m.api_key_env = Some(k.clone());
+    }
+    m.rpm = args.rpm.or(m.rpm);
+    m.tpm = args.tpm.or(m.tpm);
+    m.max_in_flight = args.max_in_flight.unwrap_or(m.max_in_flight.max(args.concurrency));
+    let (rpm_limit, tpm_limit) = (m.rpm, m.tpm);
+    // Every request of a bench is distinct and must reach the provider.
+    llm.cache.mode = CacheMode::Off;
+    llm.validate(args.config.as_deref().unwrap_or(Path::new("(flags)")))?;
+    let ledger = std::sync::Arc::new(flexvln::llm::Ledger::open("bench", args.ledger.as_deref())?);
+    let cache = std::sync::Arc::new(flexvln::llm::cache::ResponseCache::new(CacheMode::Off, "."));
+    let opts = flexvln::llm::bench::BenchOptions {
+        model: key,
+        requests: args.requests,
+        concurrency: args.concurrency,
+        prompt_tokens: args.prompt_tokens,
+        max_tokens: args.max_tokens,
+        rpm_limit,
+        tpm_limit,
+    };
+    let report = actix::System::new().block_on(async {
+        let l = ledger.clone();
+        let factory: flexvln::actors::gateway::GatewayFactory = std::sync::Arc::new(move || {
+            flexvln::llm::Gateway::build(&llm, cache.clone(), l.clone(), &Default::default())
+        });
+        let addr = flexvln::actors::gateway::LlmGatewayActor::start_supervised(factory);
+        let status = addr.send(flexvln::actors::gateway::Status).await?;
+        if !status.ready {
+            // Ask once more for the build error, as a chat would see it.
+            let probe = flexvln::llm::ChatRequest::new(opts.model.clone(), "bench", vec![]);
+            if let Ok(Err(e)) = addr.send(flexvln::actors::gateway::Chat(probe)).await {
+                anyhow::bail!(e);
+            }
+        }
+        anyhow::Ok(flexvln::llm::bench::run(&addr, &ledger, &opts).await)
+    })?;
+    ledger.flush()?;
+    if args.json {
+        let v = serde_json::json!({
+            "ok": report.ok, "failed": report.failed, "attempts": report.attempts,
+            "rate_limited": report.rate_limited, "retries": report.retries, "wall_s": report.wall_s,
+            "achieved_rpm": report.achieved_rpm, "achieved_tpm": report.achieved_tpm,
+            "p50_ms": report.p50_ms, "p95_ms": report.p95_ms, "p99_ms": report.p99_ms,
+            "queue_p50_ms": report.queue_p50_ms, "queue_p95_ms": report.queue_p95_ms, "queue_p99_ms": report.queue_p99_ms,
+            "tokens": report.tokens, "cost_usd": report.cost_usd,
+            "rpm_limit": report.rpm_limit, "tpm_limit": report.tpm_limit, "errors": report.errors,
+        });
+        println!("{v}");
+    } else {
+        print!("{report}");
+    }
+    Ok(if report.failed == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+}
+
+fn llm_ledger(file: &Path, json: bool) -> Result<ExitCode> {
+    let records = flexvln::llm::Ledger::read(file)?;
+    let summary = flexvln::llm::LedgerSummary::from_records(&records);
+    if json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print!("{}", summary.table());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn llm_mock(args: MockArgs) -> Result<ExitCode> {
+    use flexvln::llm::mock::{Latency, MockConfig, MockServer, Responder};
+    let mut cfg = MockConfig::default();
+    if args.latency_ms > 0 {
+        cfg.latency = Latency::Fixed(std::time::Duration::from_millis(args.latency_ms));
+    }
+    cfg.rpm = args.rpm;
+    cfg.tpm = args.tpm;
+    cfg.rate_limit_headers = args.rpm.is_some() || args.tpm.is_some();
+    if let Some(r) = args.reply {
+        cfg.responder = Responder::fixed(r);
+    }
+    let server = MockServer::spawn_on(cfg, args.port)?;
+    println!("{}", server.base_url());
+    std::io::stdout().flush()?;
+    // Serve until killed.
+    loop {
+        std::thread::park();
+    }
 }

@@ -8,3 +8,4 @@ mod env;
 mod metrics;
 mod official;
 mod data_fetch;
+mod llm;

@@ -1,0 +1,150 @@
+//! [`LlmGatewayActor`]: the [`Gateway`] under actix supervision, on its own arbiter.
+//!
+//! actix 0.13's `Supervisor` restarts an actor only when it *stops itself*, never after a
+//! panic, and it reuses the actor value. So every handler runs inside `catch_unwind`; a
+//! panic becomes `ctx.stop()`, and `restarting()` throws the old gateway away and builds a
+//! new one from the factory (fresh HTTP client, limiters and queues; the same cache and
+//! ledger, which live outside the actor so totals and budgets survive a restart). A caller
+//! whose call was running when the actor crashed gets [`LlmError::Unavailable`] and retries;
+//! messages still in the mailbox are served by the restarted actor. Nobody hangs.
+
+use actix::prelude::*;
+use futures::FutureExt;
+use std::panic::AssertUnwindSafe;
+use std::sync::Arc;
+
+use crate::llm::{ChatReply, ChatRequest, Gateway, LlmError};
+
+/// Builds a gateway; called on the gateway's arbiter at start and after every restart.
+pub type GatewayFactory = Arc<dyn Fn() -> Result<Gateway, LlmError> + Send + Sync>;
+
+/// Mailbox capacity: `send()` waits (back-pressure) beyond this many queued calls.
+pub const MAILBOX: usize = 8192;
+
+pub struct LlmGatewayActor {
+    factory: GatewayFactory,
+    gateway: Result<Gateway, LlmError>,
+    restarts: u32,
+}
+
+impl LlmGatewayActor {
+    /// Start the actor, supervised, on a new arbiter (its own thread and runtime).
+    pub fn start_supervised(factory: GatewayFactory) -> Addr<LlmGatewayActor> {
+        let arbiter = Arbiter::new();
+        Supervisor::start_in_arbiter(&arbiter.handle(), move |_| LlmGatewayActor {
+            factory,
+            gateway: Err(LlmError::Unavailable),
+            restarts: 0,
+        })
+    }
+
+    fn build(&mut self) {
+        self.gateway = match std::panic::catch_unwind(AssertUnwindSafe(|| (self.factory)())) {
+            Ok(r) => r,
+            Err(_) => Err(LlmError::Config("the gateway factory panicked".into())),
+        };
+        if let Err(e) = &self.gateway {
+            tracing::error!("cannot build the LLM gateway: {e}");
+        }
+    }
+}
+
+impl Actor for LlmGatewayActor {
+    type Context = Context<Self>;
+
+    fn started(&mut self, ctx: &mut Self::Context) {
+        ctx.set_mailbox_capacity(MAILBOX);
+        self.build();
+    }
+}
+
+impl Supervised for LlmGatewayActor {
+    fn restarting(&mut self, _ctx: &mut Self::Context) {
+        self.restarts += 1;
+        tracing::warn!(restarts = self.restarts, "LLM gateway actor restarting");
+        // Drop the old gateway (closing its limiters) before `started` builds a new one.
+        self.gateway = Err(LlmError::Unavailable);
+    }
+}
+
+/// Make one LLM call.
+#[derive(Message)]
+#[rtype(result = "Result<ChatReply, LlmError>")]
+pub struct Chat(pub ChatRequest);
+
+impl Handler<Chat> for LlmGatewayActor {
+    type Result = ResponseFuture<Result<ChatReply, LlmError>>;
+
+    fn handle(&mut self, msg: Chat, ctx: &mut Self::Context) -> Self::Result {
+        let gateway = match &self.gateway {
+            Ok(g) => g.clone(),
+            Err(e) => {
+                let e = e.clone();
+                return Box::pin(async move { Err(e) });
+            }
+        };
+        let me = ctx.address();
+        Box::pin(async move {
+            match AssertUnwindSafe(gateway.chat(msg.0)).catch_unwind().await {
+                Ok(r) => r,
+                Err(_) => {
+                    tracing::error!("LLM gateway call panicked; restarting the gateway");
+                    me.do_send(Restart);
+                    Err(LlmError::Unavailable)
+                }
+            }
+        })
+    }
+}
+
+/// Stop and let the supervisor restart the actor (also what a panic turns into).
+#[derive(Message)]
+#[rtype(result = "()")]
+pub struct Restart;
+
+impl Handler<Restart> for LlmGatewayActor {
+    type Result = ();
+    fn handle(&mut self, _: Restart, ctx: &mut Self::Context) {
+        ctx.stop();
+    }
+}
+
+/// How many times the actor has been restarted, and whether it holds a working gateway.
+#[derive(Message)]
+#[rtype(result = "GatewayStatus")]
+pub struct Status;
+
+#[derive(Debug, Clone, MessageResponse)]
+pub struct GatewayStatus {
+    pub restarts: u32,
+    pub ready: bool,
+    pub halted: Option<LlmError>,
+}
+
+impl Handler<Status> for LlmGatewayActor {
+    type Result = GatewayStatus;
+    fn handle(&mut self, _: Status, _: &mut Self::Context) -> GatewayStatus {
+        GatewayStatus {
+            restarts: self.restarts,
+            ready: self.gateway.is_ok(),
+            halted: self.gateway.as_ref().ok().and_then(Gateway::halted),
+        }
+    }
+}
+
+/// Crash test hook: makes the handler panic, as a bug would. The panic is caught and turned
+/// into a supervised restart.
+#[doc(hidden)]
+#[derive(Message)]
+#[rtype(result = "()")]
+pub struct InjectPanic;
+
+impl Handler<InjectPanic> for LlmGatewayActor {
+    type Result = ();
+    fn handle(&mut self, _: InjectPanic, ctx: &mut Self::Context) {
+        let r = std::panic::catch_unwind(|| panic!("injected panic (crash test)"));
+        if r.is_err() {
+            ctx.stop();
+        }
+    }
+}

@@ -1,0 +1,115 @@
+//! The content-addressed response cache.
+//!
+//! Key = SHA-256 of the canonical request: schema version, provider model name, messages
+//! (images by content hash), temperature, max_tokens, response_format, the prompt-template
+//! hash, and the sample index when temperature > 0. Entries live at
+//! `<dir>/<key[0..2]>/<key>.json`. Only successful replies are stored; API keys and headers
+//! never are. A write goes to a unique temporary file in the same directory and is renamed
+//! into place, so a crash leaves no torn entry and concurrent writers of one key are safe
+//! (the last rename wins; both wrote the same reply).
+
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use sha2::{Digest, Sha256};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use super::config::CacheMode;
+use super::request::{ChatRequest, Usage};
+
+/// Bump when the key's canonical form or the entry format changes.
+pub const SCHEMA_VERSION: u32 = 1;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct CacheEntry {
+    pub key: String,
+    pub model: String,
+    pub content: String,
+    pub usage: Usage,
+}
+
+#[derive(Debug)]
+pub struct ResponseCache {
+    mode: CacheMode,
+    dir: PathBuf,
+    seq: AtomicU64,
+}
+
+/// The canonical request that the key hashes (also useful for debugging a miss).
+pub fn canonical(req: &ChatRequest, provider_model: &str, temperature: f64, max_tokens: u32) -> Value {
+    let mut v = json!({
+        "v": SCHEMA_VERSION,
+        "model": provider_model,
+        "messages": req.messages.iter().map(|m| m.to_canonical()).collect::<Vec<_>>(),
+        "temperature": temperature,
+        "max_tokens": max_tokens,
+        "response_format": req.response_format,
+        "prompt_hash": req.prompt_hash,
+    });
+    if temperature > 0.0 {
+        v["sample"] = req.sample_index.into();
+    }
+    v
+}
+
+pub fn key_of(canonical: &Value) -> String {
+    hex::encode(Sha256::digest(canonical.to_string().as_bytes()))
+}
+
+impl ResponseCache {
+    pub fn new(mode: CacheMode, dir: impl Into<PathBuf>) -> ResponseCache {
+        ResponseCache { mode, dir: dir.into(), seq: AtomicU64::new(0) }
+    }
+
+    pub fn mode(&self) -> CacheMode {
+        self.mode
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    fn path(&self, key: &str) -> PathBuf {
+        self.dir.join(&key[..2]).join(format!("{key}.json"))
+    }
+
+    /// A stored reply, if reading is enabled and the entry exists and parses. A damaged
+    /// entry is treated as a miss (and overwritten by the next successful call).
+    pub fn get(&self, key: &str) -> Option<CacheEntry> {
+        if self.mode == CacheMode::Off {
+            return None;
+        }
+        let bytes = std::fs::read(self.path(key)).ok()?;
+        match serde_json::from_slice::<CacheEntry>(&bytes) {
+            Ok(e) if e.key == key => Some(e),
+            _ => {
+                tracing::warn!(key, "ignoring a damaged cache entry");
+                None
+            }
+        }
+    }
+
+    /// Store a successful reply (read-write mode only).
+    pub fn put(&self, entry: &CacheEntry) -> std::io::Result<()> {
+        if self.mode != CacheMode::ReadWrite {
+            return Ok(());
+        }
+        let path = self.path(&entry.key);
+        let dir = path.parent().unwrap_or(&self.dir);
+        std::fs::create_dir_all(dir)?;
+        let tmp = dir.join(format!(
+            ".{}.{}.{}.tmp",
+            entry.key,
+            std::process::id(),
+            self.seq.fetch_add(1, Ordering::Relaxed)
+        ));
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(&serde_json::to_vec(entry)?)?;
+        f.sync_all()?;
+        drop(f);
+        std::fs::rename(&tmp, &path).inspect_err(|_| {
+            let _ = std::fs::remove_file(&tmp);
+        })
+    }
+}

@@ -1,0 +1,331 @@
+//! The `[llm]` section of an experiment file: models, retries, cache.
+//!
+//! ```toml
+//! [llm.models.planner]              # a model key: what requests and roles name
+//! base_url = "https://api.openai.com/v1"   # optional: $OPENAI_BASE_URL, else OpenAI
+//! api_key_env = "OPENAI_API_KEY"    # the NAME of the variable; keys never go in files
+//! model = "gpt-4o-mini"
+//! temperature = 0.0
+//! max_tokens = 512
+//! timeout_s = 60
+//! rpm = 500                         # requests per minute (optional)
+//! tpm = 200000                      # tokens per minute (optional)
+//! max_in_flight = 64
+//! price_input_per_mtok = 0.15       # $ per million tokens
+//! price_cached_input_per_mtok = 0.075
+//! price_output_per_mtok = 0.60
+//! image_tokens = 765                # token estimate charged per image part
+//! tokenizer = "auto"                # auto | o200k_base | cl100k_base | estimate
+//!
+//! [llm.roles]                       # optional: role -> model key
+//! planner = "planner"
+//!
+//! [llm.retry]
+//! max_attempts = 6
+//! base_delay_ms = 250
+//! max_delay_ms = 20000
+//!
+//! [llm.cache]
+//! mode = "read-write"               # off | read | read-write
+//! dir = "cache/llm"
+//! ```
+//!
+//! Parsing is strict (`deny_unknown_fields`); [`LlmConfig::validate`] checks values and
+//! reports the file, the dotted field and what was expected.
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Where OpenAI lives when nothing else says.
+pub const OPENAI_BASE_URL: &str = "https://api.openai.com/v1";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: cannot read: {message}")]
+    Io { path: PathBuf, message: String },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("{path}: field `{field}`: expected {expected}")]
+    Field { path: PathBuf, field: String, expected: String },
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LlmConfig {
+    #[serde(default)]
+    pub models: BTreeMap<String, ModelConfig>,
+    #[serde(default)]
+    pub roles: BTreeMap<String, String>,
+    #[serde(default)]
+    pub retry: RetryConfig,
+    #[serde(default)]
+    pub cache: CacheConfig,
+    /// Stop making paid calls once the run's ledger passes this many dollars.
+    #[serde(default)]
+    pub max_usd: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Tokenizer {
+    /// `o200k_base` for gpt-4o / gpt-4.1 / gpt-5 / o-series names, `cl100k_base` for gpt-4 and
+    /// gpt-3.5, else the character estimate.
+    #[default]
+    Auto,
+    O200kBase,
+    Cl100kBase,
+    /// ⌈characters / 4⌉ per text part (documented estimate for non-OpenAI models).
+    Estimate,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    #[serde(default)]
+    pub base_url: Option<String>,
+    #[serde(default)]
+    pub api_key_env: Option<String>,
+    pub model: String,
+    #[serde(default)]
+    pub temperature: f64,
+    #[serde(default = "default_max_tokens")]
+    pub max_tokens: u32,
+    #[serde(default = "default_timeout")]
+    pub timeout_s: f64,
+    #[serde(default)]
+    pub rpm: Option<u32>,
+    #[serde(default)]
+    pub tpm: Option<u64>,
+    #[serde(default = "default_in_flight")]
+    pub max_in_flight: usize,
+    #[serde(default)]
+    pub price_input_per_mtok: f64,
+    #[serde(default)]
+    pub price_cached_input_per_mtok: f64,
+    #[serde(default)]
+    pub price_output_per_mtok: f64,
+    #[serde(default = "default_image_tokens")]
+    pub image_tokens: u32,
+    #[serde(default)]
+    pub tokenizer: Tokenizer,
+}
+
+fn default_max_tokens() -> u32 {
+    512
+}
+fn default_timeout() -> f64 {
+    60.0
+}
+fn default_in_flight() -> usize {
+    64
+}
+fn default_image_tokens() -> u32 {
+    765
+}
+
+impl ModelConfig {
+    /// A model with every default, talking to `base_url` (used by `llm bench` without a file).
+    pub fn new(model: &str, base_url: Option<String>) -> ModelConfig {
+        ModelConfig {
+            base_url,
+            api_key_env: None,
+            model: model.to_string(),
+            temperature: 0.0,
+            max_tokens: default_max_tokens(),
+            timeout_s: default_timeout(),
+            rpm: None,
+            tpm: None,
+            max_in_flight: default_in_flight(),
+            price_input_per_mtok: 0.0,
+            price_cached_input_per_mtok: 0.0,
+            price_output_per_mtok: 0.0,
+            image_tokens: default_image_tokens(),
+            tokenizer: Tokenizer::Auto,
+        }
+    }
+
+    /// The endpoint base: configured, else `$OPENAI_BASE_URL`, else OpenAI's.
+    pub fn resolved_base_url(&self) -> String {
+        self.base_url
+            .clone()
+            .or_else(|| std::env::var("OPENAI_BASE_URL").ok().filter(|s| !s.is_empty()))
+            .unwrap_or_else(|| OPENAI_BASE_URL.to_string())
+            .trim_end_matches('/')
+            .to_string()
+    }
+
+    /// The name of the variable holding the key: configured, else `OPENAI_API_KEY` when the
+    /// model talks to OpenAI's defaults (as OpenAI's SDKs do), else none.
+    pub fn resolved_key_env(&self) -> Option<String> {
+        match (&self.api_key_env, &self.base_url) {
+            (Some(k), _) => Some(k.clone()),
+            (None, None) => Some("OPENAI_API_KEY".to_string()),
+            (None, Some(_)) => None,
+        }
+    }
+
+    /// Cost in dollars of a call with this usage.
+    pub fn cost_usd(&self, prompt: u64, cached: u64, completion: u64) -> f64 {
+        let uncached = prompt.saturating_sub(cached) as f64;
+        (uncached * self.price_input_per_mtok
+            + cached as f64 * self.price_cached_input_per_mtok
+            + completion as f64 * self.price_output_per_mtok)
+            / 1e6
+    }
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RetryConfig {
+    #[serde(default = "default_attempts")]
+    pub max_attempts: u32,
+    #[serde(default = "default_base_delay")]
+    pub base_delay_ms: u64,
+    #[serde(default = "default_max_delay")]
+    pub max_delay_ms: u64,
+}
+
+fn default_attempts() -> u32 {
+    6
+}
+fn default_base_delay() -> u64 {
+    250
+}
+fn default_max_delay() -> u64 {
+    20_000
+}
+
+impl Default for RetryConfig {
+    fn default() -> Self {
+        RetryConfig { max_attempts: default_attempts(), base_delay_ms: default_base_delay(), max_delay_ms: default_max_delay() }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum CacheMode {
+    Off,
+    Read,
+    #[default]
+    ReadWrite,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CacheConfig {
+    #[serde(default)]
+    pub mode: CacheMode,
+    #[serde(default = "default_cache_dir")]
+    pub dir: PathBuf,
+}
+
+fn default_cache_dir() -> PathBuf {
+    PathBuf::from("cache/llm")
+}
+
+impl Default for CacheConfig {
+    fn default() -> Self {
+        CacheConfig { mode: CacheMode::default(), dir: default_cache_dir() }
+    }
+}
+
+/// An experiment file. For now it holds the `[llm]` section; the pipeline's sections join it.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    pub llm: LlmConfig,
+}
+
+impl ExperimentConfig {
+    /// Read, parse and validate an experiment file.
+    pub fn load(path: &Path) -> Result<ExperimentConfig, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError::Io { path: path.to_path_buf(), message: e.to_string() })?;
+        let cfg: ExperimentConfig =
+            toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        cfg.llm.validate(path)?;
+        Ok(cfg)
+    }
+}
+
+impl LlmConfig {
+    /// Check every value; `path` names the file in errors.
+    pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let bad = |field: String, expected: &str| ConfigError::Field {
+            path: path.to_path_buf(),
+            field,
+            expected: expected.to_string(),
+        };
+        for (key, m) in &self.models {
+            let f = |name: &str| format!("llm.models.{key}.{name}");
+            if m.model.trim().is_empty() {
+                return Err(bad(f("model"), "a non-empty model name"));
+            }
+            if let Some(url) = &m.base_url {
+                let ok = reqwest::Url::parse(url).is_ok_and(|u| matches!(u.scheme(), "http" | "https"));
+                if !ok {
+                    return Err(bad(f("base_url"), &format!("an http(s) URL, found `{url}`")));
+                }
+            }
+            if let Some(k) = &m.api_key_env {
+                if k.is_empty() || k.contains(char::is_whitespace) || k.starts_with("sk-") {
+                    return Err(bad(f("api_key_env"), "the NAME of an environment variable (never the key itself)"));
+                }
+            }
+            if !(0.0..=2.0).contains(&m.temperature) {
+                return Err(bad(f("temperature"), "a number in [0, 2]"));
+            }
+            if m.max_tokens == 0 {
+                return Err(bad(f("max_tokens"), "a positive integer"));
+            }
+            if !(m.timeout_s > 0.0 && m.timeout_s.is_finite()) {
+                return Err(bad(f("timeout_s"), "a positive number of seconds"));
+            }
+            if m.rpm == Some(0) {
+                return Err(bad(f("rpm"), "a positive integer (omit it for no limit)"));
+            }
+            if m.tpm == Some(0) {
+                return Err(bad(f("tpm"), "a positive integer (omit it for no limit)"));
+            }
+            if m.max_in_flight == 0 {
+                return Err(bad(f("max_in_flight"), "a positive integer"));
+            }
+            for (name, v) in [
+                ("price_input_per_mtok", m.price_input_per_mtok),
+                ("price_cached_input_per_mtok", m.price_cached_input_per_mtok),
+                ("price_output_per_mtok", m.price_output_per_mtok),
+            ] {
+                if !(v >= 0.0 && v.is_finite()) {
+                    return Err(bad(f(name), "a non-negative price in dollars per million tokens"));
+                }
+            }
+        }
+        for (role, key) in &self.roles {
+            if !self.models.contains_key(key) {
+                let known: Vec<&str> = self.models.keys().map(String::as_str).collect();
+                return Err(bad(format!("llm.roles.{role}"), &format!("one of the model keys [{}], found `{key}`", known.join(", "))));
+            }
+        }
+        if self.retry.max_attempts == 0 {
+            return Err(bad("llm.retry.max_attempts".into(), "at least 1"));
+        }
+        if self.retry.base_delay_ms > self.retry.max_delay_ms {
+            return Err(bad("llm.retry.base_delay_ms".into(), "at most llm.retry.max_delay_ms"));
+        }
+        if let Some(v) = self.max_usd {
+            if !(v >= 0.0 && v.is_finite()) {
+                return Err(bad("llm.max_usd".into(), "a non-negative number of dollars"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The model key a role uses: `roles[role]`, else a model named like the role.
+    pub fn model_for_role<'a>(&'a self, role: &str) -> Option<&'a str> {
+        self.roles
+            .get(role)
+            .map(String::as_str)
+            .or_else(|| self.models.get_key_value(role).map(|(k, _)| k.as_str()))
+    }
+}

@@ -1,0 +1,483 @@
+//! [`Gateway`]: the one place every LLM call goes through.
+//!
+//! A call: cache lookup (a hit costs $0 and is recorded as a hit) → budget check →
+//! `max_in_flight` permit → FIFO rate-limit admission (tokens estimated and charged up front)
+//! → HTTP → classification → settle tokens against the reported usage → cache write →
+//! ledger record. Classification:
+//!
+//! | answer                                          | action                         |
+//! |-------------------------------------------------|--------------------------------|
+//! | 429 `rate_limit_exceeded`                       | pause the model for `Retry-After`, retry |
+//! | 429 `insufficient_quota`, 401, 403, unknown model | fatal: the gateway halts, every call fails with one message |
+//! | other 4xx                                       | this call fails, no retry      |
+//! | 5xx, timeout, connection error, truncated or malformed body | retry with backoff |
+//!
+//! Retries back off exponentially with full jitter (`base · 2^k`, capped, uniformly
+//! scaled), up to `retry.max_attempts` attempts. `x-ratelimit-remaining-*` /
+//! `x-ratelimit-reset-*` headers resync the model's buckets on every answer.
+//!
+//! The gateway is plain async code; [`crate::actors::gateway::LlmGatewayActor`] runs it
+//! under actix supervision. Build it inside the tokio runtime it will run on: the HTTP client
+//! and the limiters' dispatchers belong to that runtime.
+
+use rand::Rng;
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use tokio::sync::Semaphore;
+
+use super::cache::{self, CacheEntry, ResponseCache};
+use super::config::{LlmConfig, ModelConfig, RetryConfig};
+use super::ledger::{CallRecord, Ledger};
+use super::limiter::RateLimiter;
+use super::request::{ChatReply, ChatRequest, Usage};
+use super::tokens;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LlmError {
+    #[error("model `{model}`: {message}; the run is stopped (fix the account, key or model name, then resume)")]
+    Fatal { model: String, status: Option<u16>, message: String },
+    #[error("model `{model}`: call failed after {attempts} attempt(s): {message}")]
+    Failed { model: String, status: Option<u16>, message: String, attempts: u32 },
+    #[error("budget reached: ${spent:.4} spent, limit ${limit:.4}")]
+    BudgetExhausted { spent: f64, limit: f64 },
+    #[error("unknown model key `{key}` (configured: {known})")]
+    UnknownModel { key: String, known: String },
+    #[error("the LLM gateway is unavailable (restarting); retry the call")]
+    Unavailable,
+    #[error("LLM configuration: {0}")]
+    Config(String),
+}
+
+impl LlmError {
+    /// Whether the whole run must stop (as opposed to this one call failing).
+    pub fn is_fatal(&self) -> bool {
+        matches!(self, LlmError::Fatal { .. } | LlmError::BudgetExhausted { .. } | LlmError::Config(_))
+    }
+}
+
+/// An API key read from the environment. Its `Debug` never shows it.
+#[derive(Clone)]
+struct ApiKey(String);
+
+impl std::fmt::Debug for ApiKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ApiKey(<redacted>)")
+    }
+}
+
+struct ModelRuntime {
+    key: String,
+    cfg: ModelConfig,
+    url: String,
+    api_key: Option<ApiKey>,
+    limiter: Arc<RateLimiter>,
+    in_flight: Semaphore,
+}
+
+/// Options that come from the run rather than the config file.
+#[derive(Debug, Clone, Default)]
+pub struct GatewayOptions {
+    /// Overrides `llm.max_usd`.
+    pub max_usd: Option<f64>,
+}
+
+struct Inner {
+    models: BTreeMap<String, ModelRuntime>,
+    retry: RetryConfig,
+    client: reqwest::Client,
+    cache: Arc<ResponseCache>,
+    ledger: Arc<Ledger>,
+    max_usd: Option<f64>,
+    halted: Mutex<Option<LlmError>>,
+}
+
+impl Drop for Inner {
+    fn drop(&mut self) {
+        for m in self.models.values() {
+            m.limiter.close();
+        }
+    }
+}
+
+/// Cheap to clone; all clones share limiters, cache and ledger.
+#[derive(Clone)]
+pub struct Gateway {
+    inner: Arc<Inner>,
+}
+
+impl Gateway {
+    /// Build from a validated config. Reads API keys from the environment variables the
+    /// config names; a missing variable is a configuration error naming the field.
+    pub fn build(
+        config: &LlmConfig,
+        cache: Arc<ResponseCache>,
+        ledger: Arc<Ledger>,
+        opts: &GatewayOptions,
+    ) -> Result<Gateway, LlmError> {
+        let client = reqwest::Client::builder()
+            .pool_max_idle_per_host(4096)
+            .build()
+            .map_err(|e| LlmError::Config(format!("cannot build the HTTP client: {e}")))?;
+        let mut models = BTreeMap::new();
+        for (key, cfg) in &config.models {
+            let api_key = match cfg.resolved_key_env() {
+                None => None,
+                Some(var) => match std::env::var(&var) {
+                    Ok(v) if !v.is_empty() => Some(ApiKey(v)),
+                    _ => {
+                        return Err(LlmError::Config(format!(
+                            "model `{key}`: environment variable {var} (llm.models.{key}.api_key_env) is not set"
+                        )))
+                    }
+                },
+            };
+            models.insert(
+                key.clone(),
+                ModelRuntime {
+                    key: key.clone(),
+                    url: format!("{}/chat/completions", cfg.resolved_base_url()),
+                    api_key,
+                    limiter: RateLimiter::new(cfg.rpm, cfg.tpm),
+                    in_flight: Semaphore::new(cfg.max_in_flight),
+                    cfg: cfg.clone(),
+                },
+            );
+        }
+        Ok(Gateway {
+            inner: Arc::new(Inner {
+                models,
+                retry: config.retry,
+                client,
+                cache,
+                ledger,
+                max_usd: opts.max_usd.or(config.max_usd),
+                halted: Mutex::new(None),
+            }),
+        })
+    }
+
+    pub fn ledger(&self) -> &Arc<Ledger> {
+        &self.inner.ledger
+    }
+
+    /// The limiter of a model key (tests and reports).
+    pub fn limiter(&self, key: &str) -> Option<&Arc<RateLimiter>> {
+        self.inner.models.get(key).map(|m| &m.limiter)
+    }
+
+    /// The fatal error that halted the gateway, if any.
+    pub fn halted(&self) -> Option<LlmError> {
+        self.inner.halted.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// Make one call.
+    pub async fn chat(&self, req: ChatRequest) -> Result<ChatReply, LlmError> {
+        let inner = &self.inner;
+        if let Some(e) = self.halted() {
+            return Err(e);
+        }
+        let m = inner.models.get(&req.model).ok_or_else(|| LlmError::UnknownModel {
+            key: req.model.clone(),
+            known: inner.models.keys().cloned().collect::<Vec<_>>().join(", "),
+        })?;
+        let temperature = req.temperature.unwrap_or(m.cfg.temperature);
+        let max_tokens = req.max_tokens.unwrap_or(m.cfg.max_tokens);
+        let started = Instant::now();
+        let mut record = CallRecord {
+            episode_id: req.episode_id.clone(),
+            role: req.role.clone(),
+            model: m.key.clone(),
+            provider_model: m.cfg.model.clone(),
+            reask: req.reask,
+            ..Default::default()
+        };
+
+        // 1. Cache.
+        let key = cache::key_of(&cache::canonical(&req, &m.cfg.model, temperature, max_tokens));
+        if let Some(hit) = inner.cache.get(&key) {
+            record.cache_hit = true;
+            record.prompt_tokens = hit.usage.prompt_tokens;
+            record.completion_tokens = hit.usage.completion_tokens;
+            record.cached_tokens = hit.usage.cached_tokens;
+            record.latency_ms = ms(started.elapsed());
+            record.ts_ms = now_ms();
+            inner.ledger.record(record);
+            return Ok(ChatReply {
+                content: hit.content,
+                usage: hit.usage,
+                cache_hit: true,
+                attempts: 0,
+                queue_wait: Duration::ZERO,
+                latency: started.elapsed(),
+                cost_usd: 0.0,
+            });
+        }
+
+        // 2. Budget: no new paid call once the ledger has passed it.
+        if let Some(limit) = inner.max_usd {
+            let spent = inner.ledger.total_cost();
+            if spent >= limit {
+                return Err(LlmError::BudgetExhausted { spent, limit });
+            }
+        }
+
+        // 3. Concurrency, then FIFO rate-limit admission for every attempt.
+        let mut queue_wait = Duration::ZERO;
+        let permit_wait = Instant::now();
+        let _permit = m.in_flight.acquire().await.map_err(|_| LlmError::Unavailable)?;
+        queue_wait += permit_wait.elapsed();
+        let body = request_body(&req, &m.cfg.model, temperature, max_tokens);
+        let charge = tokens::estimate_prompt(&m.cfg, &req.messages) + u64::from(max_tokens);
+        let mut last_err = (None, String::new());
+        let mut attempts = 0;
+        while attempts < inner.retry.max_attempts {
+            attempts += 1;
+            let t = Instant::now();
+            if !m.limiter.acquire(charge).await {
+                return Err(LlmError::Unavailable);
+            }
+            queue_wait += t.elapsed();
+            let call_started = Instant::now();
+            let outcome = self.attempt(m, &body).await;
+            let latency = call_started.elapsed();
+            match outcome {
+                Attempt::Ok { content, usage, status } => {
+                    let usage = usage.unwrap_or_else(|| Usage {
+                        prompt_tokens: charge - u64::from(max_tokens),
+                        completion_tokens: tokens::count_text(tokens::resolve(m.cfg.tokenizer, &m.cfg.model), &content),
+                        cached_tokens: 0,
+                    });
+                    m.limiter.settle(charge, usage.total());
+                    let cost = m.cfg.cost_usd(usage.prompt_tokens, usage.cached_tokens, usage.completion_tokens);
+                    if let Err(e) = inner.cache.put(&CacheEntry { key, model: m.cfg.model.clone(), content: content.clone(), usage }) {
+                        tracing::warn!(dir = %inner.cache.dir().display(), "cannot write the response cache: {e}");
+                    }
+                    record.prompt_tokens = usage.prompt_tokens;
+                    record.completion_tokens = usage.completion_tokens;
+                    record.cached_tokens = usage.cached_tokens;
+                    record.attempts = attempts;
+                    record.queue_wait_ms = ms(queue_wait);
+                    record.latency_ms = ms(latency);
+                    record.http_status = Some(status);
+                    record.cost_usd = cost;
+                    record.ts_ms = now_ms();
+                    inner.ledger.record(record);
+                    return Ok(ChatReply { content, usage, cache_hit: false, attempts, queue_wait, latency, cost_usd: cost });
+                }
+                Attempt::Retry { status, message, retry_after, rate_limited } => {
+                    m.limiter.settle(charge, 0);
+                    record.rate_limited += u32::from(rate_limited);
+                    tracing::debug!(model = %m.key, attempt = attempts, ?status, "retrying: {message}");
+                    last_err = (status, message);
+                    match retry_after {
+                        // The pause holds every call of the model; this one re-queues behind it.
+                        Some(d) => m.limiter.pause_until(Instant::now() + d),
+                        None if attempts < inner.retry.max_attempts => tokio::time::sleep(backoff(&inner.retry, attempts)).await,
+                        None => {}
+                    }
+                }
+                Attempt::Fail { status, message } => {
+                    m.limiter.settle(charge, 0);
+                    return Err(self.fail(record, attempts, queue_wait, status, message, false));
+                }
+                Attempt::Fatal { status, message } => {
+                    m.limiter.settle(charge, 0);
+                    return Err(self.fail(record, attempts, queue_wait, status, message, true));
+                }
+            }
+        }
+        let (status, message) = last_err;
+        Err(self.fail(record, attempts, queue_wait, status, message, false))
+    }
+
+    fn fail(&self, mut record: CallRecord, attempts: u32, queue_wait: Duration, status: Option<u16>, message: String, fatal: bool) -> LlmError {
+        record.attempts = attempts;
+        record.queue_wait_ms = ms(queue_wait);
+        record.http_status = status;
+        record.error = Some(message.clone());
+        record.ts_ms = now_ms();
+        let model = record.model.clone();
+        self.inner.ledger.record(record);
+        if fatal {
+            let err = LlmError::Fatal { model, status, message };
+            let mut halted = self.inner.halted.lock().unwrap_or_else(|p| p.into_inner());
+            if halted.is_none() {
+                tracing::error!("{err}");
+                *halted = Some(err.clone());
+            }
+            halted.clone().unwrap_or(err)
+        } else {
+            LlmError::Failed { model, status, message, attempts }
+        }
+    }
+
+    async fn attempt(&self, m: &ModelRuntime, body: &Value) -> Attempt {
+        let mut rb = self.inner.client.post(&m.url).timeout(Duration::from_secs_f64(m.cfg.timeout_s)).json(body);
+        if let Some(k) = &m.api_key {
+            rb = rb.bearer_auth(&k.0);
+        }
+        let resp = match rb.send().await {
+            Ok(r) => r,
+            Err(e) => {
+                let what = if e.is_timeout() { "timed out" } else if e.is_connect() { "connection failed" } else { "request failed" };
+                return Attempt::Retry { status: None, message: format!("{what}: {}", error_chain(&e)), retry_after: None, rate_limited: false };
+            }
+        };
+        let status = resp.status().as_u16();
+        let headers = resp.headers().clone();
+        resync(&m.limiter, &headers);
+        let bytes = match resp.bytes().await {
+            Ok(b) => b,
+            Err(e) => {
+                let what = if e.is_timeout() { "timed out reading the reply" } else { "truncated reply" };
+                return Attempt::Retry { status: Some(status), message: format!("{what}: {}", error_chain(&e)), retry_after: None, rate_limited: false };
+            }
+        };
+        classify(status, &headers, &bytes)
+    }
+}
+
+enum Attempt {
+    Ok { content: String, usage: Option<Usage>, status: u16 },
+    Retry { status: Option<u16>, message: String, retry_after: Option<Duration>, rate_limited: bool },
+    Fail { status: Option<u16>, message: String },
+    Fatal { status: Option<u16>, message: String },
+}
+
+fn request_body(req: &ChatRequest, model: &str, temperature: f64, max_tokens: u32) -> Value {
+    let mut body = json!({
+        "model": model,
+        "messages": req.messages.iter().map(|m| m.to_wire()).collect::<Vec<_>>(),
+        "temperature": temperature,
+        "max_tokens": max_tokens,
+    });
+    if let Some(rf) = &req.response_format {
+        body["response_format"] = rf.clone();
+    }
+    body
+}
+
+/// Sort an answer into the classes of the module table.
+fn classify(status: u16, headers: &reqwest::header::HeaderMap, bytes: &[u8]) -> Attempt {
+    let json: Option<Value> = serde_json::from_slice(bytes).ok();
+    let err_code = json.as_ref().and_then(|v| v["error"]["code"].as_str().or_else(|| v["error"]["type"].as_str())).unwrap_or("").to_string();
+    let err_msg = json
+        .as_ref()
+        .and_then(|v| v["error"]["message"].as_str().or_else(|| v["error"].as_str()))
+        .map(str::to_string)
+        .unwrap_or_else(|| String::from_utf8_lossy(&bytes[..bytes.len().min(200)]).into_owned());
+    let describe = |what: &str| format!("HTTP {status} {what}: {err_msg}");
+    match status {
+        200..=299 => match json {
+            None => Attempt::Retry { status: Some(status), message: "malformed JSON in the reply".into(), retry_after: None, rate_limited: false },
+            Some(v) => match v["choices"][0]["message"]["content"].as_str() {
+                Some(content) => Attempt::Ok { content: content.to_string(), usage: parse_usage(&v["usage"]), status },
+                None => Attempt::Retry { status: Some(status), message: "reply has no choices[0].message.content".into(), retry_after: None, rate_limited: false },
+            },
+        },
+        429 if err_code == "insufficient_quota" => Attempt::Fatal { status: Some(status), message: describe("insufficient quota") },
+        429 => Attempt::Retry {
+            status: Some(status),
+            message: describe("rate limited"),
+            retry_after: retry_after(headers),
+            rate_limited: true,
+        },
+        401 => Attempt::Fatal { status: Some(status), message: describe("unauthorized (check the API key)") },
+        403 => Attempt::Fatal { status: Some(status), message: describe("forbidden") },
+        404 if err_code == "model_not_found" || err_msg.to_ascii_lowercase().contains("model") => {
+            Attempt::Fatal { status: Some(status), message: describe("unknown model") }
+        }
+        408 | 409 => Attempt::Retry { status: Some(status), message: describe("retryable"), retry_after: retry_after(headers), rate_limited: false },
+        400..=499 => Attempt::Fail { status: Some(status), message: describe("request rejected") },
+        _ => Attempt::Retry { status: Some(status), message: describe("server error"), retry_after: None, rate_limited: false },
+    }
+}
+
+fn parse_usage(u: &Value) -> Option<Usage> {
+    let prompt = u["prompt_tokens"].as_u64()?;
+    let completion = u["completion_tokens"].as_u64().unwrap_or(0);
+    let cached = u["prompt_tokens_details"]["cached_tokens"].as_u64().unwrap_or(0).min(prompt);
+    Some(Usage { prompt_tokens: prompt, completion_tokens: completion, cached_tokens: cached })
+}
+
+fn header<'a>(h: &'a reqwest::header::HeaderMap, name: &str) -> Option<&'a str> {
+    h.get(name).and_then(|v| v.to_str().ok()).map(str::trim)
+}
+
+fn retry_after(h: &reqwest::header::HeaderMap) -> Option<Duration> {
+    header(h, "retry-after-ms")
+        .and_then(|v| v.parse::<f64>().ok())
+        .map(|ms| Duration::from_secs_f64(ms.max(0.0) / 1000.0))
+        .or_else(|| header(h, "retry-after").and_then(parse_duration))
+}
+
+fn resync(limiter: &RateLimiter, h: &reqwest::header::HeaderMap) {
+    let num = |n: &str| header(h, n).and_then(|v| v.parse::<u64>().ok());
+    let dur = |n: &str| header(h, n).and_then(parse_duration);
+    let (rr, rt) = (num("x-ratelimit-remaining-requests"), num("x-ratelimit-remaining-tokens"));
+    if rr.is_some() || rt.is_some() {
+        limiter.resync(rr, dur("x-ratelimit-reset-requests"), rt, dur("x-ratelimit-reset-tokens"));
+    }
+}
+
+/// Parse `Retry-After` / `x-ratelimit-reset-*` values: plain seconds (`2`, `0.5`) or
+/// concatenated units (`1m30s`, `250ms`, `6m0s`, `1h2m`, `1.5s`).
+pub fn parse_duration(s: &str) -> Option<Duration> {
+    let s = s.trim();
+    if s.is_empty() {
+        return None;
+    }
+    if let Ok(secs) = s.parse::<f64>() {
+        return (secs >= 0.0 && secs.is_finite()).then(|| Duration::from_secs_f64(secs));
+    }
+    let mut total = 0.0;
+    let mut rest = s;
+    while !rest.is_empty() {
+        let num_len = rest.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(rest.len());
+        if num_len == 0 {
+            return None;
+        }
+        let value: f64 = rest[..num_len].parse().ok()?;
+        rest = &rest[num_len..];
+        let unit_len = rest.find(|c: char| c.is_ascii_digit() || c == '.').unwrap_or(rest.len());
+        let scale = match &rest[..unit_len] {
+            "h" => 3600.0,
+            "m" => 60.0,
+            "s" => 1.0,
+            "ms" => 1e-3,
+            "us" | "µs" => 1e-6,
+            "ns" => 1e-9,
+            _ => return None,
+        };
+        total += value * scale;
+        rest = &rest[unit_len..];
+    }
+    Some(Duration::from_secs_f64(total))
+}
+
+/// Full-jitter backoff before attempt `attempt + 1`.
+pub fn backoff(retry: &RetryConfig, attempt: u32) -> Duration {
+    let cap = (retry.base_delay_ms as f64 * 2f64.powi(attempt.saturating_sub(1) as i32)).min(retry.max_delay_ms as f64);
+    Duration::from_secs_f64(rand::thread_rng().gen_range(0.0..=cap.max(0.0)) / 1000.0)
+}
+
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cur = c.source();
+    }
+    s
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1000.0
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}

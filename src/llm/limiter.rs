@@ -1,0 +1,241 @@
+//! Per-model rate limiting: a requests-per-minute and a tokens-per-minute bucket, served in
+//! strict FIFO order, with global pauses (429 `Retry-After`, exhausted headers).
+//!
+//! Callers queue a ticket with their token charge; one dispatcher task per model admits the
+//! head of the queue as soon as both buckets hold enough, so a large request is never starved
+//! by small ones behind it (they wait for it). Buckets refill continuously at `limit / 60 s`
+//! up to `limit`. A charge larger than a bucket's capacity is admitted when the bucket is
+//! full (and drives it negative), so it cannot block the queue forever.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+use tokio::sync::{oneshot, Notify};
+
+#[derive(Debug)]
+struct Bucket {
+    capacity: f64,
+    level: f64,
+    per_sec: f64,
+    at: Instant,
+}
+
+impl Bucket {
+    fn new(per_minute: f64, now: Instant) -> Bucket {
+        Bucket { capacity: per_minute, level: per_minute, per_sec: per_minute / 60.0, at: now }
+    }
+
+    fn refill(&mut self, now: Instant) {
+        let dt = now.saturating_duration_since(self.at).as_secs_f64();
+        self.level = (self.level + dt * self.per_sec).min(self.capacity);
+        self.at = now;
+    }
+
+    /// Time until `need` is available (zero if it is now).
+    fn wait_for(&self, need: f64) -> Duration {
+        let need = need.min(self.capacity);
+        if self.level >= need {
+            Duration::ZERO
+        } else {
+            Duration::from_secs_f64((need - self.level) / self.per_sec)
+        }
+    }
+}
+
+struct Ticket {
+    tokens: u64,
+    grant: oneshot::Sender<()>,
+}
+
+struct State {
+    requests: Option<Bucket>,
+    tokens: Option<Bucket>,
+    paused_until: Option<Instant>,
+    queue: VecDeque<Ticket>,
+    closed: bool,
+}
+
+/// One model's limiter. Create it inside a tokio runtime (it spawns its dispatcher).
+pub struct RateLimiter {
+    state: Mutex<State>,
+    changed: Notify,
+}
+
+impl RateLimiter {
+    pub fn new(rpm: Option<u32>, tpm: Option<u64>) -> Arc<RateLimiter> {
+        let now = Instant::now();
+        let limiter = Arc::new(RateLimiter {
+            state: Mutex::new(State {
+                requests: rpm.map(|r| Bucket::new(f64::from(r), now)),
+                tokens: tpm.map(|t| Bucket::new(t as f64, now)),
+                paused_until: None,
+                queue: VecDeque::new(),
+                closed: false,
+            }),
+            changed: Notify::new(),
+        });
+        tokio::spawn(dispatch(limiter.clone()));
+        limiter
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // A poisoned lock only means another thread panicked mid-update of plain numbers.
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Wait for admission of a call that will use `tokens` tokens. Returns `false` if the
+    /// limiter was closed.
+    pub async fn acquire(&self, tokens: u64) -> bool {
+        let (tx, rx) = oneshot::channel();
+        {
+            let mut s = self.lock();
+            if s.closed {
+                return false;
+            }
+            s.queue.push_back(Ticket { tokens, grant: tx });
+        }
+        self.changed.notify_one();
+        rx.await.is_ok()
+    }
+
+    /// Correct the token bucket once the real usage is known (`charged` was taken up front).
+    pub fn settle(&self, charged: u64, actual: u64) {
+        let mut s = self.lock();
+        if let Some(b) = s.tokens.as_mut() {
+            b.level = (b.level + charged as f64 - actual as f64).min(b.capacity);
+        }
+        drop(s);
+        self.changed.notify_one();
+    }
+
+    /// Stop all dispatch until `until` (a 429's `Retry-After`); later pauses extend it.
+    pub fn pause_until(&self, until: Instant) {
+        let mut s = self.lock();
+        if s.paused_until.is_none_or(|p| p < until) {
+            s.paused_until = Some(until);
+        }
+        drop(s);
+        self.changed.notify_one();
+    }
+
+    /// Adopt the provider's view from `x-ratelimit-*` headers: never more than it says
+    /// remains; when nothing remains, pause until its reset.
+    pub fn resync(&self, remaining_requests: Option<u64>, reset_requests: Option<Duration>, remaining_tokens: Option<u64>, reset_tokens: Option<Duration>) {
+        let now = Instant::now();
+        let mut pause = None;
+        let mut guard = self.lock();
+        let s = &mut *guard;
+        for (bucket, remaining, reset) in [
+            (&mut s.requests, remaining_requests, reset_requests),
+            (&mut s.tokens, remaining_tokens, reset_tokens),
+        ] {
+            let Some(rem) = remaining else { continue };
+            if let Some(b) = bucket.as_mut() {
+                b.refill(now);
+                b.level = b.level.min(rem as f64);
+            }
+            if rem == 0 {
+                if let Some(r) = reset {
+                    pause = Some(pause.map_or(now + r, |p: Instant| p.max(now + r)));
+                }
+            }
+        }
+        if let Some(p) = pause {
+            if s.paused_until.is_none_or(|q| q < p) {
+                s.paused_until = Some(p);
+            }
+        }
+        drop(guard);
+        self.changed.notify_one();
+    }
+
+    /// Current bucket levels (requests, tokens), for tests and reports.
+    pub fn levels(&self) -> (Option<f64>, Option<f64>) {
+        let now = Instant::now();
+        let mut s = self.lock();
+        if let Some(b) = s.requests.as_mut() {
+            b.refill(now);
+        }
+        if let Some(b) = s.tokens.as_mut() {
+            b.refill(now);
+        }
+        (s.requests.as_ref().map(|b| b.level), s.tokens.as_ref().map(|b| b.level))
+    }
+
+    pub fn queued(&self) -> usize {
+        self.lock().queue.len()
+    }
+
+    /// Refuse new tickets and drop queued ones (their callers see `false`).
+    pub fn close(&self) {
+        let mut s = self.lock();
+        s.closed = true;
+        s.queue.clear();
+        drop(s);
+        self.changed.notify_one();
+    }
+}
+
+/// The dispatcher: admits the queue head when the buckets allow, sleeps otherwise.
+/// It holds the limiter until [`RateLimiter::close`] is called (the gateway closes its
+/// limiters when it is dropped).
+async fn dispatch(l: Arc<RateLimiter>) {
+    loop {
+        let wait = {
+            let now = Instant::now();
+            let mut s = l.lock();
+            if s.closed {
+                return;
+            }
+            let mut wait: Option<Duration> = None;
+            loop {
+                if let Some(p) = s.paused_until {
+                    if p > now {
+                        wait = Some(p - now);
+                        break;
+                    }
+                    s.paused_until = None;
+                }
+                let Some(head) = s.queue.front() else { break };
+                if head.grant.is_closed() {
+                    // The caller gave up (timeout, dropped future): skip it.
+                    s.queue.pop_front();
+                    continue;
+                }
+                let need_tokens = head.tokens as f64;
+                let mut w = Duration::ZERO;
+                if let Some(b) = s.requests.as_mut() {
+                    b.refill(now);
+                    w = w.max(b.wait_for(1.0));
+                }
+                if let Some(b) = s.tokens.as_mut() {
+                    b.refill(now);
+                    w = w.max(b.wait_for(need_tokens));
+                }
+                if w > Duration::ZERO {
+                    wait = Some(w);
+                    break;
+                }
+                if let Some(b) = s.requests.as_mut() {
+                    b.level -= 1.0;
+                }
+                if let Some(b) = s.tokens.as_mut() {
+                    b.level -= need_tokens;
+                }
+                let t = s.queue.pop_front().expect("front exists");
+                let _ = t.grant.send(());
+            }
+            wait
+        };
+        match wait {
+            // Sleep until the head can go, or until something changes.
+            Some(w) => {
+                tokio::select! {
+                    _ = tokio::time::sleep(w) => {}
+                    _ = l.changed.notified() => {}
+                }
+            }
+            None => l.changed.notified().await,
+        }
+    }
+}

@@ -1,1 +1,0 @@
-//! placeholder: the loopback OpenAI-compatible test server
