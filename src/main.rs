@@ -97,6 +97,9 @@ struct BenchArgs {
     /// Write the ledger of the bench calls here
     #[arg(long, value_name = "FILE")]
     ledger: Option<PathBuf>,
+    /// Stop making calls once this many dollars are spent (calls in flight finish)
+    #[arg(long, value_name = "USD")]
+    max_usd: Option<f64>,
     /// Print one JSON object
     #[arg(long)]
     json: bool,
@@ -356,8 +359,9 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
     };
     let report = actix::System::new().block_on(async {
         let l = ledger.clone();
+        let gw_opts = flexvln::llm::GatewayOptions { max_usd: args.max_usd };
         let factory: flexvln::actors::gateway::GatewayFactory = std::sync::Arc::new(move || {
-            flexvln::llm::Gateway::build(&llm, cache.clone(), l.clone(), &Default::default())
+            flexvln::llm::Gateway::build(&llm, cache.clone(), l.clone(), &gw_opts)
         });
         let addr = flexvln::actors::gateway::LlmGatewayActor::start_supervised(factory);
         let status = addr.send(flexvln::actors::gateway::Status).await?;

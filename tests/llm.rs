@@ -191,11 +191,11 @@ async fn a_429_pauses_the_model_for_retry_after_then_resumes() {
 #[tokio::test]
 async fn exhausted_headers_pause_dispatch_and_resync_the_buckets() {
     let server = MockServer::spawn(MockConfig { rate_limit_headers: true, rpm: Some(1000), ..Default::default() }).unwrap();
-    let r = rig(&config(&server, |m| m.rpm = Some(5000)), CacheMode::Off, None, GatewayOptions::default());
+    let r = rig(&config(&server, |m| m.rpm = Some(600_000)), CacheMode::Off, None, GatewayOptions::default());
     r.gw.chat(ask("a")).await.unwrap();
     let (level, _) = r.gw.limiter("m").unwrap().levels();
-    // The server said 999 remain (its limit is 1000); ours would say ~4999. Allow for refill since.
-    let refill = server.requests()[0].at.elapsed().as_secs_f64() * 5000.0 / 60.0;
+    // The server said 999 remain (its limit is 1000); our bucket holds 10,000. Allow for refill.
+    let refill = server.requests()[0].at.elapsed().as_secs_f64() * 600_000.0 / 60.0;
     assert!(level.unwrap() <= 999.0 + refill + 1e-6, "bucket {level:?} not resynced to the server's 999 remaining");
     // A success that says nothing remains for 300 ms holds the next call back.
     let ok_body = r#"{"id":"x","object":"chat.completion","choices":[{"index":0,"message":{"role":"assistant","content":"ok"},"finish_reason":"stop"}],"usage":{"prompt_tokens":5,"completion_tokens":1,"total_tokens":6}}"#;
@@ -213,8 +213,8 @@ async fn exhausted_headers_pause_dispatch_and_resync_the_buckets() {
 
 #[tokio::test]
 async fn the_limiter_serves_fifo_so_a_large_request_is_not_starved() {
-    let limiter = RateLimiter::new(None, Some(60_000)); // 1,000 tokens per second
-    assert!(limiter.acquire(60_000).await); // drain the bucket
+    let limiter = RateLimiter::new(None, Some(60_000)); // holds 1,000 tokens, refills ~983 per second
+    assert!(limiter.acquire(1_000).await); // drain the bucket
     let order = Arc::new(std::sync::Mutex::new(Vec::new()));
     let mut tasks = Vec::new();
     for (name, tokens) in [("large", 800u64), ("small1", 10), ("small2", 10), ("small3", 10)] {
@@ -241,13 +241,17 @@ async fn the_limiter_serves_fifo_so_a_large_request_is_not_starved() {
 
 #[tokio::test]
 async fn the_rpm_bucket_spaces_requests_after_the_burst() {
-    let limiter = RateLimiter::new(Some(600), None); // burst 600, then 10 per second
+    let limiter = RateLimiter::new(Some(6_000), None); // burst of 100 (one second's worth), then ~98 per second
     let t = Instant::now();
-    for _ in 0..605 {
+    for _ in 0..100 {
+        assert!(limiter.acquire(1).await);
+    }
+    assert!(t.elapsed() < Duration::from_millis(200), "the burst is immediate");
+    for _ in 0..50 {
         assert!(limiter.acquire(1).await);
     }
     let took = t.elapsed();
-    assert!(took >= Duration::from_millis(450), "5 requests past the burst need ~0.5 s, took {took:?}");
+    assert!(took >= Duration::from_millis(480), "50 requests past the burst need ~0.51 s, took {took:?}");
     limiter.close();
 }
 
@@ -553,4 +557,30 @@ fn responder_controls_reply_content() {
         r.gw.chat(ask("anything")).await.unwrap()
     });
     assert_eq!(reply.content, "Finished!");
+}
+
+#[tokio::test]
+async fn unparseable_replies_are_reasked_a_bounded_number_of_times() {
+    use flexvln::llm::reask::{ask_parsed, AskError};
+    let server = MockServer::spawn(MockConfig::default()).unwrap();
+    server.push_script([Behaviour::Content("no idea".into()), Behaviour::Content("Direction: 3".into())]);
+    let r = rig(&config(&server, |_| {}), CacheMode::Off, None, GatewayOptions::default());
+    let parse = |s: &str| s.strip_prefix("Direction: ").and_then(|d| d.parse::<u32>().ok()).ok_or_else(|| "expected `Direction: <n>`".to_string());
+    let gw = r.gw.clone();
+    let (dir, reply) = ask_parsed(|q| { let gw = gw.clone(); async move { gw.chat(q).await } }, ask("where?"), 2, parse).await.unwrap();
+    assert_eq!((dir, reply.content.as_str()), (3, "Direction: 3"));
+    // The second ask carried the bad reply and the error back to the model.
+    let second = &server.requests()[1].body["messages"];
+    assert_eq!(second[2]["content"], "no idea");
+    assert!(second[3]["content"].as_str().unwrap().contains("expected `Direction: <n>`"));
+    // Every ask is in the ledger with its re-ask index.
+    r.ledger.flush().unwrap();
+    let reasks: Vec<u32> = Ledger::read(r.ledger.path().unwrap()).unwrap().iter().map(|c| c.reask).collect();
+    assert_eq!(reasks, vec![0, 1]);
+    // The bound holds.
+    server.set_default(Behaviour::Content("still no idea".into()));
+    let gw = r.gw.clone();
+    let err = ask_parsed(|q| { let gw = gw.clone(); async move { gw.chat(q).await } }, ask("again?"), 2, parse).await.unwrap_err();
+    assert!(matches!(err, AskError::Unparseable { asks: 3, .. }), "{err:?}");
+    assert_eq!(server.request_count(), 5);
 }

@@ -3,9 +3,14 @@
 //!
 //! Callers queue a ticket with their token charge; one dispatcher task per model admits the
 //! head of the queue as soon as both buckets hold enough, so a large request is never starved
-//! by small ones behind it (they wait for it). Buckets refill continuously at `limit / 60 s`
-//! up to `limit`. A charge larger than a bucket's capacity is admitted when the bucket is
-//! full (and drives it negative), so it cannot block the queue forever.
+//! by small ones behind it (they wait for it). A charge larger than a bucket's capacity is
+//! admitted when the bucket is full (and drives it negative), so it cannot block the queue.
+//!
+//! Sizing: a bucket holds one second's worth (`limit / 60`) and refills at
+//! `limit · 59/60` per minute. Providers enforce limits over short periods as well as per
+//! minute, so large bursts are refused; and with these numbers no 60-second window ever sees
+//! more than `limit` (burst + refill = limit/60 + 59·limit/60), while the sustained rate is
+//! 98.3 % of the limit.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -22,7 +27,8 @@ struct Bucket {
 
 impl Bucket {
     fn new(per_minute: f64, now: Instant) -> Bucket {
-        Bucket { capacity: per_minute, level: per_minute, per_sec: per_minute / 60.0, at: now }
+        let capacity = (per_minute / 60.0).max(1.0);
+        Bucket { capacity, level: capacity, per_sec: per_minute * (59.0 / 60.0) / 60.0, at: now }
     }
 
     fn refill(&mut self, now: Instant) {
@@ -91,6 +97,11 @@ impl RateLimiter {
             let mut s = self.lock();
             if s.closed {
                 return false;
+            }
+            // Fast path: nobody is waiting and the buckets allow it now (FIFO is preserved
+            // because the queue is empty).
+            if s.queue.is_empty() && admit_now(&mut s, tokens, Instant::now()) {
+                return true;
             }
             s.queue.push_back(Ticket { tokens, grant: tx });
         }
@@ -176,6 +187,41 @@ impl RateLimiter {
     }
 }
 
+/// How long until a call of `tokens` fits both buckets (zero: now).
+fn time_until(s: &mut State, tokens: u64, now: Instant) -> Duration {
+    let mut w = Duration::ZERO;
+    if let Some(b) = s.requests.as_mut() {
+        b.refill(now);
+        w = w.max(b.wait_for(1.0));
+    }
+    if let Some(b) = s.tokens.as_mut() {
+        b.refill(now);
+        w = w.max(b.wait_for(tokens as f64));
+    }
+    w
+}
+
+fn consume(s: &mut State, tokens: u64) {
+    if let Some(b) = s.requests.as_mut() {
+        b.level -= 1.0;
+    }
+    if let Some(b) = s.tokens.as_mut() {
+        b.level -= tokens as f64;
+    }
+}
+
+/// Admit a call immediately if not paused and both buckets allow it.
+fn admit_now(s: &mut State, tokens: u64, now: Instant) -> bool {
+    if s.paused_until.is_some_and(|p| p > now) {
+        return false;
+    }
+    if time_until(s, tokens, now) > Duration::ZERO {
+        return false;
+    }
+    consume(s, tokens);
+    true
+}
+
 /// The dispatcher: admits the queue head when the buckets allow, sleeps otherwise.
 /// It holds the limiter until [`RateLimiter::close`] is called (the gateway closes its
 /// limiters when it is dropped).
@@ -202,28 +248,16 @@ async fn dispatch(l: Arc<RateLimiter>) {
                     s.queue.pop_front();
                     continue;
                 }
-                let need_tokens = head.tokens as f64;
-                let mut w = Duration::ZERO;
-                if let Some(b) = s.requests.as_mut() {
-                    b.refill(now);
-                    w = w.max(b.wait_for(1.0));
-                }
-                if let Some(b) = s.tokens.as_mut() {
-                    b.refill(now);
-                    w = w.max(b.wait_for(need_tokens));
-                }
+                let tokens = head.tokens;
+                let w = time_until(&mut s, tokens, now);
                 if w > Duration::ZERO {
                     wait = Some(w);
                     break;
                 }
-                if let Some(b) = s.requests.as_mut() {
-                    b.level -= 1.0;
+                consume(&mut s, tokens);
+                if let Some(t) = s.queue.pop_front() {
+                    let _ = t.grant.send(());
                 }
-                if let Some(b) = s.tokens.as_mut() {
-                    b.level -= need_tokens;
-                }
-                let t = s.queue.pop_front().expect("front exists");
-                let _ = t.grant.send(());
             }
             wait
         };

@@ -7,6 +7,7 @@
 //! - [`cache`]: the content-addressed on-disk response cache.
 //! - [`ledger`]: the per-call cost and latency ledger and its summaries.
 //! - [`gateway`]: [`Gateway`], which puts them together with retries and error classes.
+//! - [`reask`]: bounded re-asking when a reply cannot be parsed.
 //! - [`bench`]: `flexvln llm bench`.
 //! - [`mock`]: a loopback OpenAI-compatible server for tests, benches and dry runs.
 
@@ -17,6 +18,7 @@ pub mod gateway;
 pub mod ledger;
 pub mod limiter;
 pub mod mock;
+pub mod reask;
 pub mod request;
 pub mod tokens;
 
