@@ -38,7 +38,7 @@ pub struct ObjectIndex {
 impl ObjectIndex {
     /// Load `BBoxes.json`.
     pub fn load(path: &Path) -> Result<ObjectIndex, DatasetError> {
-        let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, format!("{e} (see `flexvln data check`)")))?;
+        let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, format!("{e}{}", super::record::DATA_HINT)))?;
         let raw: indexmap_like::Ordered<indexmap_like::Ordered<RawObject>> = match serde_json::from_slice(&bytes) {
             Ok(r) => r,
             Err(e) => return Err(diagnose(path, &bytes, e)),

@@ -36,14 +36,18 @@ impl DatasetError {
     }
 }
 
+/// What a missing data-root file's error adds.
+pub const DATA_HINT: &str = " (see `flexvln data check` / `flexvln data fetch`)";
+
 /// Read and parse a JSON file.
 pub fn read_json(path: &Path) -> Result<Value, DatasetError> {
+    read_json_hinted(path, "")
+}
+
+/// Read and parse a JSON file; `hint` is appended when the file does not exist.
+pub fn read_json_hinted(path: &Path, hint: &str) -> Result<Value, DatasetError> {
     let bytes = std::fs::read(path).map_err(|e| {
-        let hint = if e.kind() == std::io::ErrorKind::NotFound {
-            " (see `flexvln data check` / `flexvln data fetch`)"
-        } else {
-            ""
-        };
+        let hint = if e.kind() == std::io::ErrorKind::NotFound { hint } else { "" };
         DatasetError::io(path, format!("{e}{hint}"))
     })?;
     serde_json::from_slice(&bytes).map_err(|e| DatasetError::json(path, &e))
@@ -52,12 +56,15 @@ pub fn read_json(path: &Path) -> Result<Value, DatasetError> {
 /// Read a JSON list file, or a JSON-lines file (one object per line) when `jsonl`.
 pub fn read_records(path: &Path, jsonl: bool) -> Result<Vec<Value>, DatasetError> {
     if !jsonl {
-        return match read_json(path)? {
+        return match read_json_hinted(path, DATA_HINT)? {
             Value::Array(items) => Ok(items),
             other => Err(DatasetError::invalid(path, format!("expected a JSON list of records, found {}", kind(&other)))),
         };
     }
-    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        let hint = if e.kind() == std::io::ErrorKind::NotFound { DATA_HINT } else { "" };
+        DatasetError::io(path, format!("{e}{hint}"))
+    })?;
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
