@@ -584,3 +584,41 @@ async fn unparseable_replies_are_reasked_a_bounded_number_of_times() {
     assert!(matches!(err, AskError::Unparseable { asks: 3, .. }), "{err:?}");
     assert_eq!(server.request_count(), 5);
 }
+
+#[test]
+fn openai_defaults_come_from_the_environment_like_the_sdks() {
+    let server = MockServer::spawn(MockConfig::default()).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_flexvln"))
+        .args(["llm", "bench", "--model", "gpt-4o-mini", "--requests", "3", "--concurrency", "2", "--json"])
+        .env("OPENAI_BASE_URL", server.base_url())
+        .env("OPENAI_API_KEY", "sk-from-env")
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(server.request_count(), 3);
+    let req = &server.requests()[0];
+    assert_eq!(req.header("authorization"), Some("Bearer sk-from-env"));
+    assert_eq!(req.body["model"], "gpt-4o-mini");
+}
+
+#[test]
+fn token_estimates_use_tiktoken_for_openai_models_and_chars_otherwise() {
+    use flexvln::llm::config::Tokenizer;
+    use flexvln::llm::tokens;
+    assert_eq!(tokens::resolve(Tokenizer::Auto, "gpt-4o-mini"), Tokenizer::O200kBase);
+    assert_eq!(tokens::resolve(Tokenizer::Auto, "openai/gpt-4.1"), Tokenizer::O200kBase);
+    assert_eq!(tokens::resolve(Tokenizer::Auto, "gpt-4-turbo"), Tokenizer::Cl100kBase);
+    assert_eq!(tokens::resolve(Tokenizer::Auto, "llama3.2:3b"), Tokenizer::Estimate);
+    assert_eq!(tokens::count_text(Tokenizer::O200kBase, "hello world"), 2);
+    assert_eq!(tokens::count_text(Tokenizer::Estimate, "hello world"), 3); // ceil(11 / 4)
+    let mut m = ModelConfig::new("local", None);
+    m.tokenizer = Tokenizer::Estimate;
+    m.image_tokens = 100;
+    let msgs = vec![
+        Message::system("abcd"),
+        Message { role: "user".into(), content: vec![Part::Text("abcdefgh".into()), Part::Image { mime: "image/png".into(), data: Arc::new(vec![0; 10]) }] },
+    ];
+    // (4 + 1) + (4 + 2 + 100)
+    assert_eq!(tokens::estimate_prompt(&m, &msgs), 111);
+}
