@@ -9,4 +9,8 @@ if ! python3 -c 'import networkx, numpy' 2>/dev/null; then
     python3 -m pip install --quiet --disable-pip-version-check networkx numpy
 fi
 
+# The text-embedding model and ONNX Runtime (tests/embedding.rs), under models/.
+bash scripts/setup_models.sh
+export ORT_DYLIB_PATH="${FLEXVLN_MODELS:-$PWD/models}/onnxruntime/libonnxruntime.so.1.31.1"
+
 cargo test --locked

@@ -22,6 +22,9 @@ pub mod data;
 pub mod datadir;
 pub mod env;
 pub mod llm;
+pub mod perception;
+pub mod models;
+pub mod prompts;
 
 #[path = "../actors/mod.rs"]
 pub mod actors;

@@ -9,3 +9,6 @@ mod metrics;
 mod official;
 mod data_fetch;
 mod llm;
+mod agent_text;
+mod render;
+mod embedding;

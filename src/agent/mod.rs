@@ -2,5 +2,6 @@
 //! `flexvln baseline`; the FlexVLN agent itself runs as actors (see [`crate::actors`]).
 
 pub mod baseline;
+pub mod flexvln;
 
 pub use baseline::{BaselineAgent, BaselineError};

@@ -1,0 +1,54 @@
+//! Step 4, when the followers disagree: a multiple-choice question over the candidate moves
+//! (trajectory description #2), answered with one letter.
+
+use super::describe::{letter, MoveText};
+
+/// The options block: `(A) Turn left to the sofa, facing toward a living room.` per line.
+pub fn options(candidates: &[MoveText]) -> String {
+    candidates.iter().enumerate().map(|(i, c)| format!("({}) {}.", letter(i), c.text.trim_end_matches('.'))).collect::<Vec<_>>().join("\n")
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("expected one option letter between A and {last}, got `{reply}`")]
+pub struct ChoiceError {
+    pub last: char,
+    pub reply: String,
+}
+
+/// The chosen option's index. Accepts `B`, `(B)`, `B.`, `Answer: B`, `**B**`, `Option B`,
+/// and a reply that repeats the option's text; rejects anything ambiguous.
+pub fn parse(reply: &str, candidates: &[MoveText]) -> Result<usize, ChoiceError> {
+    let n = candidates.len();
+    let err = || ChoiceError { last: letter(n.saturating_sub(1)), reply: reply.chars().take(200).collect() };
+    if n == 0 {
+        return Err(err());
+    }
+    let t = reply.trim();
+    let stripped = t
+        .trim_start_matches(|c: char| c == '*' || c.is_whitespace())
+        .trim_start_matches("Answer:")
+        .trim_start_matches("answer:")
+        .trim_start_matches("Option")
+        .trim_start_matches("option")
+        .trim();
+    let body = stripped.trim_start_matches(['(', '*', '[']);
+    let token: String = body.chars().take_while(|c| c.is_ascii_alphabetic()).collect();
+    // A lone letter, ended by the reply or by punctuation (`B`, `B)`, `B.`, `B:`), not a
+    // one-letter word such as "I pick ...".
+    let delimited = body[token.len()..].chars().next().is_none_or(|c| ")].:*,".contains(c));
+    if token.len() == 1 && delimited {
+        let c = token.chars().next().unwrap_or(' ').to_ascii_uppercase();
+        let i = (c as u8).wrapping_sub(b'A') as usize;
+        if i < n {
+            return Ok(i);
+        }
+        return Err(err());
+    }
+    // The model wrote the option out instead of its letter.
+    let lower = t.to_ascii_lowercase();
+    let hits: Vec<usize> = candidates.iter().enumerate().filter(|(_, c)| lower.contains(&c.text.trim_end_matches('.').to_ascii_lowercase())).map(|(i, _)| i).collect();
+    match hits.as_slice() {
+        [one] => Ok(*one),
+        _ => Err(err()),
+    }
+}

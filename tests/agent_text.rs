@@ -1,0 +1,159 @@
+//! The FlexVLN text layer: prompts, observations, move descriptions and the strict parsers.
+
+use std::f64::consts::PI;
+
+use flexvln::agent::flexvln::describe::{self, Surroundings};
+use flexvln::agent::flexvln::observation::{self, dominant_sector};
+use flexvln::agent::flexvln::planner::{self, PlanError, PlannerOutput};
+use flexvln::agent::flexvln::{arbiter, locator, verifier};
+use flexvln::benchmark::objects::ObjectAnnotation;
+use flexvln::env::geometry::Sector;
+use flexvln::env::{MoveDirection, NavGraph};
+use flexvln::prompts::{render, PromptError, PromptSet};
+use rand::SeedableRng;
+
+use crate::support::toy_scan;
+
+#[test]
+fn prompts_load_hash_and_render_strictly() {
+    let set = PromptSet::load(&PromptSet::default_dir()).unwrap();
+    let principle = ["role", "objective", "input_definitions", "output_requirements", "abilities", "constraints"].map(|p| format!("planner/{p}"));
+    let names: Vec<&str> = principle.iter().map(String::as_str).collect();
+    let system = set.join(&names).unwrap();
+    assert!(system.contains("Agent2") && system.contains("Finished!") && system.contains("go out of"));
+    assert_eq!(set.hashes().len(), set.hashes().values().collect::<std::collections::BTreeSet<_>>().len(), "distinct files, distinct hashes");
+    let h1 = set.hash_of(&names).unwrap();
+    assert_eq!(h1.len(), 64);
+    assert_ne!(h1, set.hash_of(&names[..5]).unwrap());
+    let user = set.render("planner/user", &[("instruction", "Find the vase"), ("history", "(none)"), ("observation", "Height off ground is 0.0 meters."), ("feedback", "")]).unwrap();
+    assert!(user.starts_with("Instruction: Find the vase"));
+    assert_eq!(
+        set.render("planner/user", &[("instruction", "x")]).unwrap_err(),
+        PromptError::Unfilled { name: "planner/user".into(), placeholder: "history".into(), given: "instruction".into() }
+    );
+    assert!(matches!(render("t", "{a}", &[("a", "1"), ("b", "2")]), Err(PromptError::Unused { .. })));
+    assert_eq!(render("t", "{{literal}} {a} {not a placeholder", &[("a", "1")]).unwrap(), "{literal} 1 {not a placeholder");
+    assert!(matches!(set.get("planner/nope"), Err(PromptError::Missing { .. })));
+    // Editing a file changes its hash.
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("p")).unwrap();
+    std::fs::write(dir.path().join("p/a.txt"), "one").unwrap();
+    let a = PromptSet::load(dir.path()).unwrap().hashes();
+    std::fs::write(dir.path().join("p/a.txt"), "two").unwrap();
+    assert_ne!(a, PromptSet::load(dir.path()).unwrap().hashes());
+}
+
+fn obj(id: &str, name: &str, views: &[u8]) -> ObjectAnnotation {
+    ObjectAnnotation { obj_id: id.into(), name: name.into(), visible_pos: views.to_vec() }
+}
+
+#[test]
+fn observations_group_annotated_objects_into_the_four_views() {
+    // Facing heading 0: views 12 (0°) front, 15 (90°) right, 18 (180°) back, 21 (270°) left.
+    assert_eq!(dominant_sector(0.0, &[15, 16, 27]), Some(Sector::Right));
+    assert_eq!(dominant_sector(0.0, &[11, 12, 13]), Some(Sector::Front), "views at 330, 0 and 30 degrees");
+    assert_eq!(dominant_sector(PI, &[12]), Some(Sector::Back), "turning around puts the same view behind");
+    assert_eq!(dominant_sector(0.0, &[]), None);
+    let dir = tempfile::tempdir().unwrap();
+    let g = NavGraph::load("toy", &toy_scan(dir.path())).unwrap();
+    let objects = [obj("1", "sofa", &[12, 13]), obj("2", "lamp", &[15]), obj("3", "sofa", &[0]), obj("4", "door", &[21, 9])];
+    let o = observation::from_annotations(&g, g.ix("a").unwrap(), 0.0, &objects, Some("a living room".into()));
+    assert_eq!(
+        o.text(),
+        "Height off ground is 0.0 meters. A living room. Front: Objects in 3m: sofa. Right: Objects in 3m: lamp. \
+         Back: Objects in 3m: none. Left: Objects in 3m: door."
+    );
+    assert_eq!(o.view_text(Sector::Right), "Right: Objects in 3m: lamp.");
+    // d's floor is 1 m above the lowest floor of the toy scan.
+    let up = observation::from_annotations(&g, g.ix("d").unwrap(), 0.0, &[], None);
+    assert!(up.text().starts_with("Height off ground is 1.0 meters. Front:"), "{}", up.text());
+}
+
+#[test]
+fn moves_are_described_with_the_papers_phrases() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = NavGraph::load("toy", &toy_scan(dir.path())).unwrap();
+    let ix = |v: &str| g.ix(v).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let lamp = vec!["lamp".to_string()];
+    let m = describe::describe(&g, ix("a"), ix("b"), 0.0, &Surroundings { objects: &lamp, position: Some("a kitchen") }, &mut rng);
+    assert_eq!(m.direction, MoveDirection::TurnRight);
+    assert_eq!(m.text, "Turn right to the lamp, facing toward a kitchen");
+    assert_eq!(describe::symbolic(&m), "Turn 90 degrees. Move 3.0 meters.");
+    let m = describe::describe(&g, ix("b"), ix("c"), PI / 2.0, &Surroundings { objects: &[], position: None }, &mut rng);
+    assert_eq!(m.text, "Turn left to the next spot, facing toward the open area");
+    let up = describe::describe(&g, ix("c"), ix("d"), 0.0, &Surroundings { objects: &lamp, position: None }, &mut rng);
+    assert_eq!(up.text, "Go upstairs");
+    // The object choice is a seeded draw among those at the next viewpoint.
+    let many: Vec<String> = ["chair", "table", "plant"].map(String::from).to_vec();
+    let pick = |seed| describe::describe(&g, ix("a"), ix("c"), 0.6, &Surroundings { objects: &many, position: None }, &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed)).text;
+    assert_eq!(pick(5), pick(5));
+    assert!(pick(5).starts_with("Go forward to the "), "{}", pick(5));
+    assert!(pick(5).ends_with(", facing toward the area with the chair and the table"));
+}
+
+#[test]
+fn the_planner_parser_is_strict() {
+    let ok = "Thought: The kitchen is probably to the left.\nDirection: Left\nGuidance: Turn left, go through the doorway and stop next to the sofa.";
+    match planner::parse(ok, true).unwrap() {
+        PlannerOutput::Step { thought, direction, guidance } => {
+            assert_eq!(thought, "The kitchen is probably to the left.");
+            assert_eq!(direction, Sector::Left);
+            assert_eq!(guidance, "Turn left, go through the doorway and stop next to the sofa.");
+        }
+        other => panic!("{other:?}"),
+    }
+    let bold = "**Thought:** I have explored the hall\nand the stairs.\n**Direction:** Front\n**Guidance:** Go past the table and chairs, then turn right at the fridge.";
+    match planner::parse(bold, true).unwrap() {
+        PlannerOutput::Step { thought, direction, .. } => {
+            assert_eq!(thought, "I have explored the hall and the stairs.");
+            assert_eq!(direction, Sector::Front);
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(planner::parse("Thought: the vase is here.\nFinished!", true).unwrap(), PlannerOutput::Finished { thought: Some("the vase is here.".into()) });
+    assert_eq!(planner::parse("Finished!", true).unwrap(), PlannerOutput::Finished { thought: None });
+    assert_eq!(planner::parse("Thought: t\nDirection: Up\nGuidance: go upstairs", true).unwrap_err(), PlanError::Direction("Up".into()));
+    assert_eq!(planner::parse("Thought: t\nDirection: Left", true).unwrap_err(), PlanError::Missing("Guidance"));
+    assert_eq!(planner::parse("I would go left", true).unwrap_err(), PlanError::Missing("Direction"));
+    let walk = "Thought: t\nDirection: Back\nGuidance: Go to the kitchen and walk to the fridge.";
+    match planner::parse(walk, true).unwrap_err() {
+        PlanError::OutsideActionSpace { clause } => assert_eq!(clause, "walk to the fridge"),
+        e => panic!("{e:?}"),
+    }
+    assert!(planner::parse(walk, false).is_ok(), "the w/o-action-space ablation accepts any verb");
+    assert!(planner::check_action_space("Go out of the bedroom, turn left at the lamp then go downstairs.").is_ok());
+    assert!(planner::check_action_space("Stop.").is_ok());
+    assert!(planner::check_action_space("Go forwardly").is_err(), "phrases match whole words");
+    assert!(planner::check_action_space("Open the door").is_err());
+    assert_eq!(planner::clauses("go past the sofa, chairs and table, then stop"), vec!["go past the sofa chairs and table", "stop"]);
+}
+
+#[test]
+fn verdicts_choices_and_targets_parse() {
+    assert_eq!(verifier::parse("Feasible: Yes\nReason: the hallway is open.").unwrap(), verifier::Verdict { feasible: true, reason: "the hallway is open.".into() });
+    assert!(!verifier::parse("**Feasible:** No\n**Reason:** a closed door blocks it").unwrap().feasible);
+    assert!(!verifier::parse(r#"{"feasible": false, "reason": "wall"}"#).unwrap().feasible);
+    assert!(verifier::parse("Feasible: maybe").is_err());
+    assert!(verifier::parse("It looks fine").is_err());
+
+    let dir = tempfile::tempdir().unwrap();
+    let g = NavGraph::load("toy", &toy_scan(dir.path())).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let none = Surroundings { objects: &[], position: None };
+    let a = g.ix("a").unwrap();
+    let cands: Vec<_> = g.neighbours(a).iter().map(|&(n, _)| describe::describe(&g, a, n, 0.6, &none, &mut rng)).collect();
+    assert_ne!(cands[0].text, cands[1].text);
+    let opts = arbiter::options(&cands);
+    assert!(opts.starts_with("(A) ") && opts.contains("\n(B) "), "{opts}");
+    for (reply, want) in [("B", 1), ("(A)", 0), ("b.", 1), ("Answer: B", 1), ("**A**", 0), ("Option B", 1)] {
+        assert_eq!(arbiter::parse(reply, &cands).unwrap(), want, "{reply}");
+    }
+    assert_eq!(arbiter::parse(&format!("I pick: {}", cands[1].text), &cands).unwrap(), 1);
+    assert!(arbiter::parse("C", &cands).is_err(), "only two options");
+    assert!(arbiter::parse("none of them", &cands).is_err());
+
+    assert_eq!(locator::parse("Target: the white vase").unwrap(), "the white vase");
+    assert_eq!(locator::parse("**Target:** \"coffee table\".").unwrap(), "coffee table");
+    assert!(locator::parse("the vase").is_err());
+}
