@@ -5,13 +5,20 @@
 //! - [`datadir`]: where the annotation data lives (`--data-dir`, `FLEXVLN_DATA`, ...).
 //! - [`data`]: `flexvln data fetch|check`: download the public annotations from upstream,
 //!   verify them against the SHA-256 sums kept in the repo, report what is missing.
-//! - [`env`]: the *environment*: a scan's navigation graph ([`env::NavGraph`]), all-pairs
+//! - [`env`](mod@env): the *environment*: a scan's navigation graph ([`env::NavGraph`]), all-pairs
 //!   shortest paths, Matterport3D-simulator geometry and the paper's action phrases.
 //! - [`benchmark`]: the *benchmark*: datasets loaded into one [`benchmark::Episode`] type,
 //!   the official metrics per episode and their aggregation, submission files and scoring.
-//! - [`agent`]: agents that produce trajectories; for now the sanity baselines
-//!   (shortest-path oracle, seeded random walk).
-//! - [`actors`]: the supervised actix actors of the pipeline (pulled in from `actors/`).
+//! - [`agent`]: agents that produce trajectories: the sanity baselines (shortest-path
+//!   oracle, seeded random walk) and the FlexVLN agent's text layer (observations, move
+//!   descriptions, strict parsers of the models' answers).
+//! - [`llm`]: the LLM gateway every model call goes through (rate limits, retries, cache,
+//!   cost ledger) and a loopback OpenAI-compatible mock server.
+//! - [`models`]: local models run with ort (the Object Locator's text embeddings).
+//! - [`perception`]: turning MP3D skybox images into the agent's four views.
+//! - [`prompts`]: prompt files, loaded, hashed and filled in.
+//! - [`actors`]: the supervised actix actors (pulled in from `actors/`): for now the
+//!   LLM gateway actor.
 //!
 //! Environment, agent and benchmark are kept apart as in habitat-lab: an agent never reads
 //! the ground truth except through the oracle baseline, and metrics never run an agent.
@@ -22,8 +29,8 @@ pub mod data;
 pub mod datadir;
 pub mod env;
 pub mod llm;
-pub mod perception;
 pub mod models;
+pub mod perception;
 pub mod prompts;
 
 #[path = "../actors/mod.rs"]

@@ -8,7 +8,7 @@
 //! - [`ledger`]: the per-call cost and latency ledger and its summaries.
 //! - [`gateway`]: [`Gateway`], which puts them together with retries and error classes.
 //! - [`reask`]: bounded re-asking when a reply cannot be parsed.
-//! - [`bench`]: `flexvln llm bench`.
+//! - [`bench`](mod@bench): `flexvln llm bench`.
 //! - [`mock`]: a loopback OpenAI-compatible server for tests, benches and dry runs.
 
 pub mod bench;
