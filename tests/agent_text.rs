@@ -157,3 +157,43 @@ fn verdicts_choices_and_targets_parse() {
     assert_eq!(locator::parse("**Target:** \"coffee table\".").unwrap(), "coffee table");
     assert!(locator::parse("the vase").is_err());
 }
+
+#[test]
+fn followers_propose_and_the_ensemble_agrees_or_asks_the_arbiter() {
+    use flexvln::agent::flexvln::follower::{clause_direction, decide, summed, Choice, Decision, Follower, FollowerInput, KeywordFollower, Proposal};
+    let p = |logits: &[f64], stop: f64| Proposal { candidates: vec![10, 11, 12][..logits.len()].to_vec(), logits: logits.to_vec(), stop };
+    assert_eq!(p(&[1.0, 3.0], 0.0).argmax(), Choice::Move(11));
+    assert_eq!(p(&[1.0, 1.0], 1.0).argmax(), Choice::Stop, "ties go to stop");
+    assert_eq!(decide(&[p(&[1.0, 3.0], 0.0), p(&[0.0, 2.0], 1.0), p(&[0.0, 5.0], 1.0)]), Decision::Agreed(Choice::Move(11)));
+    assert_eq!(decide(&[p(&[3.0, 1.0], 0.0), p(&[0.0, 2.0], 1.0), p(&[4.0, 0.0], 1.0)]), Decision::Arbitrate(vec![Choice::Move(10), Choice::Move(11)]));
+    // Summed logits: 3+0+4 = 7 for 10, 1+2+0 = 3 for 11, stop 2.
+    assert_eq!(summed(&[p(&[3.0, 1.0], 0.0), p(&[0.0, 2.0], 1.0), p(&[4.0, 0.0], 1.0)]), Choice::Move(10));
+    assert_eq!(clause_direction("turn left at the lamp"), Some(MoveDirection::TurnLeft));
+    assert_eq!(clause_direction("go upstairs"), Some(MoveDirection::GoUpstairs));
+    assert_eq!(clause_direction("stop by the bed"), None);
+
+    let dir = tempfile::tempdir().unwrap();
+    let g = NavGraph::load("toy", &toy_scan(dir.path())).unwrap();
+    let ix = |v: &str| g.ix(v).unwrap();
+    let objects = |n: flexvln::env::NodeIx| -> Vec<String> { if g.id(n) == "b" { vec!["sofa".into(), "lamp".into()] } else { vec![] } };
+    let mut followers = KeywordFollower::presets();
+    // A clear guidance: everyone turns right to the lamp (b), then stops there.
+    let visited = [ix("a")];
+    let input = FollowerInput { graph: &g, current: ix("a"), heading: 0.0, guidance: "Turn right to the lamp and stop", moves: 0, visited: &visited, objects_at: &objects };
+    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input)).collect();
+    assert_eq!(decide(&props), Decision::Agreed(Choice::Move(ix("b"))));
+    let visited = [ix("a"), ix("b")];
+    let input = FollowerInput { graph: &g, current: ix("b"), heading: std::f64::consts::FRAC_PI_2, guidance: "Turn right to the lamp and stop", moves: 1, visited: &visited, objects_at: &objects };
+    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input)).collect();
+    assert_eq!(decide(&props), Decision::Agreed(Choice::Stop));
+    // An ambiguous one: "go to" favours going straight (c), the sofa is to the right (b).
+    let visited = [ix("a")];
+    let input = FollowerInput { graph: &g, current: ix("a"), heading: 0.6, guidance: "Go to the sofa", moves: 0, visited: &visited, objects_at: &objects };
+    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input)).collect();
+    match decide(&props) {
+        Decision::Arbitrate(choices) => {
+            assert!(choices.contains(&Choice::Move(ix("b"))) && choices.contains(&Choice::Move(ix("c"))), "{choices:?}");
+        }
+        d => panic!("expected a disagreement, got {d:?}"),
+    }
+}

@@ -9,11 +9,13 @@
 //! - [`planner`]: Step 2's strict parser (Thought / Direction / Guidance, or `Finished!`) and
 //!   the action-space check.
 //! - [`verifier`]: Step 3's feasibility verdict.
+//! - [`follower`]: Step 4's followers (a built-in keyword follower) and the ensemble rule.
 //! - [`arbiter`]: Step 4's multiple-choice question and its answer.
 //! - [`locator`]: Step 5's target phrase.
 
 pub mod arbiter;
 pub mod describe;
+pub mod follower;
 pub mod locator;
 pub mod observation;
 pub mod planner;
