@@ -163,7 +163,7 @@ impl Follower for KeywordFollower {
         // Each move works through one clause; the last one may be a "stop ..." clause.
         let k = input.moves.min(parts.len().saturating_sub(1));
         let clause = parts.get(k).map(String::as_str).unwrap_or("");
-        let wants_stop = clause.to_ascii_lowercase().starts_with("stop") || input.moves >= parts.len().max(1) + 1;
+        let wants_stop = clause.to_ascii_lowercase().starts_with("stop") || input.moves > parts.len().max(1);
         let want_dir = clause_direction(clause);
         let candidates: Vec<NodeIx> = g.neighbours(input.current).iter().map(|&(n, _)| n).collect();
         let logits = candidates
