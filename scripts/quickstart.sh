@@ -6,6 +6,7 @@ cd "$(dirname "$0")/.."
 
 cargo build --release --locked
 bin=target/release/flexvln
+export RUST_LOG="${RUST_LOG:-warn}"
 out=${FLEXVLN_OUT:-runs/quickstart}
 mkdir -p "$out"
 
