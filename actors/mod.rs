@@ -5,10 +5,12 @@
 //! depend on the library while the library spawns the actors: a cycle).
 //!
 //! - [`gateway`]: [`gateway::LlmGatewayActor`], the LLM gateway and rate limiter.
+//! - [`episode`]: [`episode::EpisodeActor`], one per episode.
 //!
 //! Rules every actor here follows (actix 0.13): a panic never reaches actix (handlers catch
 //! it and stop the actor, so its `Supervisor` restarts it), `restarting()` resets the reused
 //! actor value, and callers use `send()` (which respects the mailbox bound) rather than
 //! `do_send`.
 
+pub mod episode;
 pub mod gateway;

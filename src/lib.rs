@@ -31,6 +31,7 @@ pub mod env;
 pub mod llm;
 pub mod models;
 pub mod perception;
+pub mod pipeline;
 pub mod prompts;
 
 #[path = "../actors/mod.rs"]

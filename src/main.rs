@@ -35,11 +35,38 @@ enum Command {
     Baseline(BaselineArgs),
     /// Print a split's episodes as JSON lines (what the loaders built, e.g. CVDN-target)
     Episodes(EpisodesArgs),
+    /// Run a split with the FlexVLN pipeline into a run directory
+    Eval(EvalArgs),
     /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
     Llm {
         #[command(subcommand)]
         cmd: LlmCommand,
     },
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// The experiment file (configs/*.toml)
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// Run only the first N episodes of the split
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Run only these episode ids (comma-separated)
+    #[arg(long, value_delimiter = ',')]
+    episodes: Option<Vec<String>>,
+    /// Episodes in flight (default: the config's run.concurrency)
+    #[arg(long)]
+    concurrency: Option<usize>,
+    /// Run directory (default: runs/<config name>-<unix time>)
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Stop making paid LLM calls once this many dollars are spent
+    #[arg(long, value_name = "USD")]
+    max_usd: Option<f64>,
+    /// Print the metrics as one JSON object
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Subcommand)]
@@ -204,6 +231,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Score(args) => score(&root, args),
         Command::Baseline(args) => run_baseline(&root, args),
         Command::Episodes(args) => episodes(&root, args),
+        Command::Eval(args) => run_eval(&root, args),
         Command::Llm { cmd } => match cmd {
             LlmCommand::Bench(args) => llm_bench(args),
             LlmCommand::Ledger { file, json } => llm_ledger(&file, json),
@@ -422,4 +450,33 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
     loop {
         std::thread::park();
     }
+}
+
+fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
+    let out = args.out.clone().unwrap_or_else(|| {
+        let name = args.config.file_stem().and_then(|s| s.to_str()).unwrap_or("run");
+        let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+        PathBuf::from("runs").join(format!("{name}-{t}"))
+    });
+    let opts = flexvln::pipeline::run::EvalOptions {
+        config: args.config.clone(),
+        out: out.clone(),
+        limit: args.limit,
+        episodes: args.episodes.clone(),
+        concurrency: args.concurrency,
+        max_usd: args.max_usd,
+        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+    };
+    let s = flexvln::pipeline::run::eval(root, &opts)?;
+    if args.json {
+        println!("{}", s.metrics);
+    } else {
+        let t = &s.ledger.total;
+        println!("{} episodes in {:.1} s -> {}", s.episodes, s.wall_s, s.out.display());
+        println!("metrics: {}", s.metrics);
+        println!("end reasons: {:?}", s.end_reasons);
+        println!("LLM: {} calls ({} cache hits), {} tokens, ${:.4}, {:.1} s inference", t.calls, t.cache_hits, t.total_tokens(), t.cost_usd, t.inference_s);
+        print!("{}", s.ledger.table());
+    }
+    Ok(ExitCode::SUCCESS)
 }

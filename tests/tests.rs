@@ -12,3 +12,4 @@ mod llm;
 mod agent_text;
 mod render;
 mod embedding;
+mod pipeline;

@@ -14,7 +14,7 @@ use super::episode::DatasetKind;
 use super::record::{read_json, DatasetError, Record};
 
 /// One step of a trajectory.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct Step {
     pub viewpoint: String,
     pub heading: f64,

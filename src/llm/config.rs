@@ -230,11 +230,24 @@ impl Default for CacheConfig {
     }
 }
 
-/// An experiment file. For now it holds the `[llm]` section; the pipeline's sections join it.
+/// An experiment file: the `[llm]` section and the pipeline's sections
+/// (see [`crate::pipeline::config`]), each optional but `[llm]`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
     pub llm: LlmConfig,
+    #[serde(default)]
+    pub run: crate::pipeline::config::RunConfig,
+    #[serde(default)]
+    pub perception: crate::pipeline::config::PerceptionConfig,
+    #[serde(default)]
+    pub planner: crate::pipeline::config::PlannerConfig,
+    #[serde(default)]
+    pub verifier: crate::pipeline::config::VerifierConfig,
+    #[serde(default)]
+    pub follower: crate::pipeline::config::FollowerConfig,
+    #[serde(default)]
+    pub locator: crate::pipeline::config::LocatorConfig,
 }
 
 impl ExperimentConfig {
@@ -245,7 +258,60 @@ impl ExperimentConfig {
         let cfg: ExperimentConfig =
             toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
         cfg.llm.validate(path)?;
+        cfg.validate_pipeline(path)?;
         Ok(cfg)
+    }
+
+    /// The pipeline sections' values, and that every role the pipeline calls has a model.
+    pub fn validate_pipeline(&self, path: &Path) -> Result<(), ConfigError> {
+        let bad = |field: &str, expected: String| ConfigError::Field { path: path.to_path_buf(), field: field.to_string(), expected };
+        if self.run.concurrency == 0 {
+            return Err(bad("run.concurrency", "a positive number of episodes in flight".into()));
+        }
+        if self.run.max_steps == 0 {
+            return Err(bad("run.max_steps", "a positive number of moves".into()));
+        }
+        if self.planner.max_calls == 0 {
+            return Err(bad("planner.max_calls", "at least 1".into()));
+        }
+        if self.follower.max_moves == 0 {
+            return Err(bad("follower.max_moves", "at least 1".into()));
+        }
+        Ok(())
+    }
+
+    /// The roles this experiment calls an LLM for.
+    pub fn roles_needed(&self) -> Vec<&'static str> {
+        use crate::pipeline::config::{EnsembleMode, PositionMode, Ranker};
+        let mut r = vec!["planner"];
+        if self.verifier.enabled {
+            r.push("verifier");
+        }
+        if self.follower.ensemble == EnsembleMode::Arbiter {
+            r.push("arbiter");
+        }
+        if self.perception.position == PositionMode::Llm {
+            r.push("perception");
+        }
+        if self.locator.ranker != Ranker::None && self.run.dataset == crate::pipeline::config::DatasetName::Reverie {
+            r.push("locator");
+        }
+        r
+    }
+
+    /// Check that every needed role resolves to a model key (`[llm.roles]` or a model of
+    /// the role's name).
+    pub fn check_roles(&self, path: &Path) -> Result<(), ConfigError> {
+        for role in self.roles_needed() {
+            if self.llm.model_for_role(role).is_none() {
+                return Err(ConfigError::Field {
+                    path: path.to_path_buf(),
+                    field: format!("llm.roles.{role}"),
+                    expected: format!("a model key for the `{role}` role (the pipeline calls it with this configuration)"),
+                });
+            }
+        }
+        Ok(())
     }
 }
 

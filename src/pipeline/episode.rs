@@ -1,0 +1,431 @@
+//! One episode of FlexVLN, as an async state machine:
+//! Step 1 perceive → Step 2 plan → Step 3 verify (infeasible: back to 2 with the reason) →
+//! Step 4 follow (≤ `max_moves` moves; ensemble agreement or arbitration) → 1 … until the
+//! planner says `Finished!` or a budget runs out → Step 5 locate the target object.
+//!
+//! Every model call goes through the gateway actor; every outcome (success, budget, error)
+//! ends in one [`EpisodeRecord`].
+
+use actix::Addr;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use crate::actors::gateway::{Chat, LlmGatewayActor};
+use crate::agent::flexvln::describe::{self, MoveText, Surroundings};
+use crate::agent::flexvln::follower::{decide, summed, Choice, Decision, Follower, FollowerInput, KeywordFollower, Proposal};
+use crate::agent::flexvln::observation::{self, Observation};
+use crate::agent::flexvln::planner::{self, PlannerOutput};
+use crate::agent::flexvln::{arbiter, locator, verifier};
+use crate::agent::baseline::episode_rng;
+use crate::benchmark::objects::ObjectIndex;
+use crate::benchmark::submission::{Entry, Step};
+use crate::benchmark::{DatasetKind, Episode};
+use crate::env::geometry::{self, Sector};
+use crate::env::{NavGraph, NodeIx};
+use crate::llm::reask::{ask_parsed, AskError};
+use crate::llm::{ChatReply, ChatRequest, ExperimentConfig, LlmError, Message};
+use crate::models::embedding::{rank, TextEmbedder};
+use crate::pipeline::config::{EnsembleMode, HistoryMode, PositionMode, Ranker};
+use crate::prompts::{PromptError, PromptSet};
+
+/// The planner's six-part system principle, in order.
+pub const PRINCIPLE: [&str; 6] = [
+    "planner/role",
+    "planner/objective",
+    "planner/input_definitions",
+    "planner/output_requirements",
+    "planner/abilities",
+    "planner/constraints",
+];
+
+/// Everything episodes share: read-only after construction except the position memo.
+pub struct PipelineContext {
+    pub config: ExperimentConfig,
+    pub prompts: PromptSet,
+    pub graphs: HashMap<String, Arc<NavGraph>>,
+    pub objects: Arc<ObjectIndex>,
+    pub gateway: Addr<LlmGatewayActor>,
+    pub embedder: Option<Arc<TextEmbedder>>,
+    /// Current position per (scan, viewpoint), inferred once per run.
+    positions: Mutex<HashMap<(String, String), String>>,
+}
+
+impl PipelineContext {
+    pub fn new(
+        config: ExperimentConfig,
+        prompts: PromptSet,
+        graphs: HashMap<String, Arc<NavGraph>>,
+        objects: Arc<ObjectIndex>,
+        gateway: Addr<LlmGatewayActor>,
+        embedder: Option<Arc<TextEmbedder>>,
+    ) -> PipelineContext {
+        PipelineContext { config, prompts, graphs, objects, gateway, embedder, positions: Mutex::new(HashMap::new()) }
+    }
+}
+
+/// A move made while following a guidance.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct MoveRecord {
+    pub to: String,
+    pub text: String,
+    /// `agreement`, `arbiter` or `summed`.
+    pub decided_by: String,
+}
+
+/// One planner step with what came of it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PlanRecord {
+    pub thought: String,
+    pub direction: String,
+    pub guidance: String,
+    pub feasible: Option<bool>,
+    pub verdict_reason: Option<String>,
+    pub moves: Vec<MoveRecord>,
+    /// The followers chose to stop before `max_moves`.
+    pub stopped: bool,
+}
+
+/// The result of one episode, whatever the outcome.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EpisodeRecord {
+    pub instr_id: String,
+    pub scan: String,
+    pub instruction: String,
+    pub trajectory: Vec<Step>,
+    pub plans: Vec<PlanRecord>,
+    pub planner_calls: u32,
+    pub arbitrations: u32,
+    /// `finished`, `planner_budget`, `step_cap`, `fatal` or `error`.
+    pub end_reason: String,
+    pub error: Option<String>,
+    pub target_phrase: Option<String>,
+    pub pred_obj_id: Option<String>,
+}
+
+impl EpisodeRecord {
+    /// The official submission entry of this episode.
+    pub fn entry(&self) -> Entry {
+        let mut e = Entry::new(self.instr_id.clone(), self.trajectory.clone());
+        e.pred_obj_id.clone_from(&self.pred_obj_id);
+        e
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+enum Stop {
+    #[error("{0}")]
+    Llm(#[from] LlmError),
+    #[error("{0}")]
+    Ask(#[from] AskError),
+    #[error("{0}")]
+    Prompt(#[from] PromptError),
+    #[error("{0}")]
+    Other(String),
+}
+
+/// A gateway call through the actor; a restarting gateway is retried a few times.
+pub async fn chat(gateway: &Addr<LlmGatewayActor>, req: ChatRequest) -> Result<ChatReply, LlmError> {
+    let mut last = LlmError::Unavailable;
+    for attempt in 0..4u64 {
+        match gateway.send(Chat(req.clone())).await {
+            Ok(Err(LlmError::Unavailable)) | Err(_) => {
+                last = LlmError::Unavailable;
+                tokio::time::sleep(std::time::Duration::from_millis(50 * (attempt + 1))).await;
+            }
+            Ok(r) => return r,
+        }
+    }
+    Err(last)
+}
+
+struct Runner<'a> {
+    ctx: &'a PipelineContext,
+    ep: &'a Episode,
+    graph: &'a NavGraph,
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+impl Runner<'_> {
+    fn model(&self, role: &str) -> Result<String, Stop> {
+        self.ctx.config.llm.model_for_role(role).map(str::to_string).ok_or_else(|| Stop::Other(format!("no model for role `{role}`")))
+    }
+
+    fn request(&self, role: &str, system: String, user: String, prompt_hash: String) -> Result<ChatRequest, Stop> {
+        let mut req = ChatRequest::new(self.model(role)?, role, vec![Message::system(system), Message::user(user)]).with_episode(self.ep.instr_id.clone());
+        req.prompt_hash = Some(prompt_hash);
+        Ok(req)
+    }
+
+    async fn ask<T>(&self, req: ChatRequest, max_reasks: u32, parse: impl Fn(&str) -> Result<T, String>) -> Result<T, Stop> {
+        let gw = self.ctx.gateway.clone();
+        let (v, _) = ask_parsed(move |q| { let gw = gw.clone(); async move { chat(&gw, q).await } }, req, max_reasks, parse).await?;
+        Ok(v)
+    }
+
+    fn object_names(&self, ix: NodeIx) -> Vec<String> {
+        let mut names: Vec<String> = Vec::new();
+        for o in self.ctx.objects.objects_at(&self.ep.scan, self.graph.id(ix)) {
+            if !o.visible_pos.is_empty() && !names.contains(&o.name) {
+                names.push(o.name.clone());
+            }
+        }
+        names
+    }
+
+    /// Step 1.
+    async fn perceive(&self, ix: NodeIx, heading: f64) -> Result<Observation, Stop> {
+        let objects = self.ctx.objects.objects_at(&self.ep.scan, self.graph.id(ix));
+        let mut obs = observation::from_annotations(self.graph, ix, heading, objects, None);
+        if self.ctx.config.perception.position == PositionMode::Llm {
+            let key = (self.ep.scan.clone(), self.graph.id(ix).to_string());
+            let known = self.ctx.positions.lock().unwrap_or_else(|p| p.into_inner()).get(&key).cloned();
+            let position = match known {
+                Some(p) => p,
+                None => {
+                    // Orientation-independent input so one answer serves every heading.
+                    let north = observation::from_annotations(self.graph, ix, 0.0, objects, None);
+                    let p = &self.ctx.prompts;
+                    let req = self.request(
+                        "perception",
+                        p.get("perception/position_system")?.text.clone(),
+                        p.render("perception/position_user", &[("views", &north.views_for_position())])?,
+                        p.hash_of(&["perception/position_system", "perception/position_user"])?,
+                    )?;
+                    let pos = self.ask(req, 1, parse_position).await?;
+                    self.ctx.positions.lock().unwrap_or_else(|p| p.into_inner()).insert(key, pos.clone());
+                    pos
+                }
+            };
+            obs.current_position = Some(position);
+        }
+        Ok(obs)
+    }
+
+    fn history_text(&self, moves: &[MoveText], guidances: &[String]) -> String {
+        let cfg = &self.ctx.config.planner;
+        let mut lines: Vec<String> = match cfg.history {
+            HistoryMode::Trajectory2 => moves.iter().enumerate().map(|(i, m)| format!("{}. {}.", i + 1, m.text.trim_end_matches('.'))).collect(),
+            HistoryMode::Trajectory1 => moves.iter().enumerate().map(|(i, m)| format!("{}. {}", i + 1, describe::symbolic(m))).collect(),
+            HistoryMode::None => Vec::new(),
+        };
+        if cfg.include_guidances {
+            lines.extend(guidances.iter().enumerate().map(|(i, g)| format!("Guidance {}: {g}", i + 1)));
+        }
+        if lines.is_empty() {
+            "(none)".into()
+        } else {
+            lines.join("\n")
+        }
+    }
+
+    fn describe(&mut self, from: NodeIx, to: NodeIx, heading: f64) -> MoveText {
+        let names = self.object_names(to);
+        let position = self.ctx.positions.lock().unwrap_or_else(|p| p.into_inner()).get(&(self.ep.scan.clone(), self.graph.id(to).to_string())).cloned();
+        describe::describe(self.graph, from, to, heading, &Surroundings { objects: &names, position: position.as_deref() }, &mut self.rng)
+    }
+
+    async fn run(&mut self, rec: &mut EpisodeRecord) -> Result<(), Stop> {
+        let cfg = &self.ctx.config;
+        let start = self.graph.require(&self.ep.start).map_err(|e| Stop::Other(e.to_string()))?;
+        let mut cur = start;
+        let mut heading = self.ep.heading;
+        let mut visited = vec![start];
+        let mut moves: Vec<MoveText> = Vec::new();
+        let mut guidances: Vec<String> = Vec::new();
+        let mut feedback: Option<String> = None;
+        let p = &self.ctx.prompts;
+        let system = p.join(&PRINCIPLE)?;
+        let mut planner_names: Vec<&str> = PRINCIPLE.to_vec();
+        planner_names.push("planner/user");
+        let planner_hash = p.hash_of(&planner_names)?;
+        let mut followers: Vec<KeywordFollower> = KeywordFollower::presets();
+        loop {
+            if rec.planner_calls >= cfg.planner.max_calls {
+                rec.end_reason = "planner_budget".into();
+                return Ok(());
+            }
+            // Step 1.
+            let obs = self.perceive(cur, heading).await?;
+            // Step 2.
+            let fb = feedback.take().map(|f| format!("\nFeedback: {f}")).unwrap_or_default();
+            let user = p.render(
+                "planner/user",
+                &[("instruction", &self.ep.instruction), ("history", &self.history_text(&moves, &guidances)), ("observation", &obs.text()), ("feedback", &fb)],
+            )?;
+            let mut req = self.request("planner", system.clone(), user, planner_hash.clone())?;
+            req.sample_index = rec.planner_calls;
+            rec.planner_calls += 1;
+            let check = cfg.planner.action_space;
+            let plan = self.ask(req, cfg.planner.max_reasks, |s| planner::parse(s, check).map_err(|e| e.to_string())).await?;
+            let (thought, direction, guidance) = match plan {
+                PlannerOutput::Finished { .. } => {
+                    rec.end_reason = "finished".into();
+                    return Ok(());
+                }
+                PlannerOutput::Step { thought, direction, guidance } => (thought, direction, guidance),
+            };
+            let mut plan_rec = PlanRecord {
+                thought,
+                direction: direction.name().into(),
+                guidance: guidance.clone(),
+                feasible: None,
+                verdict_reason: None,
+                moves: Vec::new(),
+                stopped: false,
+            };
+            // Step 3.
+            if cfg.verifier.enabled {
+                let user = p.render("verifier/user", &[("direction", direction.name()), ("view", &obs.view_text(direction)), ("guidance", &guidance)])?;
+                let req = self.request("verifier", p.get("verifier/system")?.text.clone(), user, p.hash_of(&["verifier/system", "verifier/user"])?)?;
+                let verdict = self.ask(req, cfg.verifier.max_reasks, |s| verifier::parse(s).map_err(|e| e.to_string())).await?;
+                plan_rec.feasible = Some(verdict.feasible);
+                plan_rec.verdict_reason = Some(verdict.reason.clone());
+                if !verdict.feasible {
+                    feedback = Some(format!("your previous guidance \"{guidance}\" is not feasible: {}. Give a different guidance.", verdict.reason));
+                    rec.plans.push(plan_rec);
+                    continue;
+                }
+            }
+            guidances.push(guidance.clone());
+            // Step 4: face the chosen direction, then follow.
+            heading = geometry::wrap_tau(heading + sector_offset(direction));
+            let follow_text = if cfg.follower.concat_guidances { guidances.join(" ") } else { guidance.clone() };
+            if !cfg.follower.keep_map {
+                visited = vec![cur];
+            }
+            let mut guidance_moves: Vec<MoveText> = Vec::new();
+            for m in 0..cfg.follower.max_moves {
+                let objects_at = |n: NodeIx| self.object_names(n);
+                let input = FollowerInput { graph: self.graph, current: cur, heading, guidance: &follow_text, moves: m, visited: &visited, objects_at: &objects_at };
+                let proposals: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input)).collect();
+                let (choice, how) = match cfg.follower.ensemble {
+                    EnsembleMode::Summed => (summed(&proposals), "summed"),
+                    EnsembleMode::Arbiter => match decide(&proposals) {
+                        Decision::Agreed(c) => (c, "agreement"),
+                        Decision::Arbitrate(choices) => {
+                            rec.arbitrations += 1;
+                            (self.arbitrate(cur, heading, &guidance, &guidance_moves, &choices).await?, "arbiter")
+                        }
+                    },
+                };
+                let next = match choice {
+                    Choice::Stop => {
+                        plan_rec.stopped = true;
+                        break;
+                    }
+                    Choice::Move(n) => n,
+                };
+                let mv = self.describe(cur, next, heading);
+                heading = self.graph.heading(cur, next);
+                plan_rec.moves.push(MoveRecord { to: mv.to.clone(), text: mv.text.clone(), decided_by: how.into() });
+                guidance_moves.push(mv.clone());
+                moves.push(mv);
+                cur = next;
+                visited.push(next);
+                rec.trajectory.push(Step { viewpoint: self.graph.id(next).to_string(), heading, elevation: 0.0 });
+                if rec.trajectory.len() > cfg.run.max_steps {
+                    rec.plans.push(plan_rec);
+                    rec.end_reason = "step_cap".into();
+                    return Ok(());
+                }
+            }
+            rec.plans.push(plan_rec);
+        }
+    }
+
+    async fn arbitrate(&mut self, cur: NodeIx, heading: f64, guidance: &str, done: &[MoveText], choices: &[Choice]) -> Result<Choice, Stop> {
+        let options: Vec<MoveText> = choices
+            .iter()
+            .map(|c| match c {
+                Choice::Move(n) => self.describe(cur, *n, heading),
+                Choice::Stop => MoveText { to: self.graph.id(cur).to_string(), direction: crate::env::MoveDirection::GoForward, turn_deg: 0.0, distance_m: 0.0, text: "Stop here".into() },
+            })
+            .collect();
+        let history = if done.is_empty() { "(nothing yet)".to_string() } else { done.iter().map(|m| format!("- {}", m.text)).collect::<Vec<_>>().join("\n") };
+        let p = &self.ctx.prompts;
+        let user = p.render("arbiter/user", &[("guidance", guidance), ("history", &history), ("options", &arbiter::options(&options))])?;
+        let req = self.request("arbiter", p.get("arbiter/system")?.text.clone(), user, p.hash_of(&["arbiter/system", "arbiter/user"])?)?;
+        let i = self.ask(req, self.ctx.config.follower.max_reasks, |s| arbiter::parse(s, &options).map_err(|e| e.to_string())).await?;
+        Ok(choices[i])
+    }
+
+    /// Step 5 (REVERIE): the target phrase, then the most similar annotated object.
+    async fn locate(&self, rec: &mut EpisodeRecord) -> Result<(), Stop> {
+        if self.ep.dataset != DatasetKind::Reverie || self.ctx.config.locator.ranker == Ranker::None {
+            return Ok(());
+        }
+        let p = &self.ctx.prompts;
+        let user = p.render("locator/user", &[("instruction", &self.ep.instruction)])?;
+        let req = self.request("locator", p.get("locator/system")?.text.clone(), user, p.hash_of(&["locator/system", "locator/user"])?)?;
+        let target = self.ask(req, self.ctx.config.locator.max_reasks, |s| locator::parse(s).map_err(|e| e.to_string())).await?;
+        let last = rec.trajectory.last().map(|s| s.viewpoint.clone()).unwrap_or_else(|| self.ep.start.clone());
+        let here: Vec<_> = self.ctx.objects.objects_at(&self.ep.scan, &last).to_vec();
+        rec.pred_obj_id = Some(match (here.is_empty(), &self.ctx.embedder) {
+            (true, _) => "-1".into(),
+            (false, Some(emb)) => {
+                let names: Vec<&str> = here.iter().map(|o| o.name.as_str()).collect();
+                let ranked = rank(emb, &target, &names).map_err(|e| Stop::Other(format!("locator embedding: {e}")))?;
+                here[ranked.first().map(|r| r.0).unwrap_or(0)].obj_id.clone()
+            }
+            (false, None) => return Err(Stop::Other("the locator needs the embedding model (scripts/setup_models.sh)".into())),
+        });
+        rec.target_phrase = Some(target);
+        Ok(())
+    }
+}
+
+fn parse_position(s: &str) -> Result<String, String> {
+    for line in s.lines() {
+        let l = line.trim().trim_matches('*').trim();
+        if l.len() > 8 && l[..8].eq_ignore_ascii_case("position") {
+            let v = l[8..].trim_start_matches(|c: char| c == '*' || c == ':' || c.is_whitespace()).trim_matches(|c: char| c == '.' || c == '*' || c.is_whitespace());
+            if !v.is_empty() {
+                return Ok(v.to_string());
+            }
+        }
+    }
+    Err("expected `Position: <kind of place>`".into())
+}
+
+fn sector_offset(s: Sector) -> f64 {
+    std::f64::consts::FRAC_PI_2 * (s as u8) as f64
+}
+
+/// Run one episode to its record. Never fails: errors end the episode with a reason.
+pub async fn run_episode(ctx: Arc<PipelineContext>, ep: Episode) -> EpisodeRecord {
+    let mut rec = EpisodeRecord {
+        instr_id: ep.instr_id.clone(),
+        scan: ep.scan.clone(),
+        instruction: ep.instruction.clone(),
+        trajectory: vec![Step { viewpoint: ep.start.clone(), heading: ep.heading, elevation: 0.0 }],
+        plans: Vec::new(),
+        planner_calls: 0,
+        arbitrations: 0,
+        end_reason: String::new(),
+        error: None,
+        target_phrase: None,
+        pred_obj_id: None,
+    };
+    let Some(graph) = ctx.graphs.get(&ep.scan).cloned() else {
+        rec.end_reason = "error".into();
+        rec.error = Some(format!("no graph loaded for scan {}", ep.scan));
+        return rec;
+    };
+    let mut runner = Runner { ctx: &ctx, ep: &ep, graph: &graph, rng: rand_chacha::ChaCha8Rng::from_rng(episode_rng(ctx.config.run.seed, &ep.instr_id)).unwrap_or_else(|_| rand_chacha::ChaCha8Rng::seed_from_u64(0)) };
+    let outcome = match runner.run(&mut rec).await {
+        Ok(()) => runner.locate(&mut rec).await,
+        Err(e) => Err(e),
+    };
+    if let Err(e) = outcome {
+        let fatal = matches!(&e, Stop::Llm(l) | Stop::Ask(AskError::Llm(l)) if l.is_fatal());
+        rec.end_reason = if fatal { "fatal" } else { "error" }.into();
+        rec.error = Some(e.to_string());
+        // The walk so far is still a trajectory; a locator failure keeps the navigation.
+        if ep.dataset == DatasetKind::Reverie && ctx.config.locator.ranker != Ranker::None && rec.pred_obj_id.is_none() {
+            rec.pred_obj_id = Some("-1".into());
+        }
+    }
+    rec
+}

@@ -1,0 +1,6 @@
+//! The FlexVLN pipeline: experiment configuration, the episode state machine, and
+//! `flexvln eval`'s run directory.
+
+pub mod config;
+pub mod episode;
+pub mod run;

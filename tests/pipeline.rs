@@ -1,0 +1,195 @@
+//! Full episodes of the FlexVLN pipeline through real HTTP against the mock endpoint, with
+//! replies written to exercise each branch.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use flexvln::datadir::DataRoot;
+use flexvln::llm::mock::{MockConfig, MockServer, Responder};
+use flexvln::pipeline::episode::EpisodeRecord;
+use flexvln::pipeline::run::{eval, EvalOptions};
+
+use crate::support::{flexvln, shared_data, stderr};
+
+fn text_of(body: &Value, i: usize) -> String {
+    let c = &body["messages"][i]["content"];
+    c.as_str().map(str::to_string).unwrap_or_else(|| c.to_string())
+}
+
+/// Which prompt a request comes from, by its system message.
+fn role(body: &Value) -> &'static str {
+    let sys = text_of(body, 0);
+    if sys.contains("candidate actions") {
+        "arbiter"
+    } else if sys.contains("You are a navigation agent") {
+        "planner"
+    } else if sys.contains("navigation guidance can be carried out") {
+        "verifier"
+    } else if sys.contains("extract the target object") {
+        "locator"
+    } else if sys.contains("kind of place") {
+        "perception"
+    } else {
+        "unknown"
+    }
+}
+
+fn write_config(dir: &Path, url: &str, extra: &str) -> PathBuf {
+    let p = dir.join("exp.toml");
+    let text = format!(
+        "[llm.models.m]\nbase_url = \"{url}\"\nmodel = \"mock-model\"\nprice_input_per_mtok = 1.0\nprice_output_per_mtok = 2.0\n\
+         [llm.roles]\nplanner = \"m\"\nverifier = \"m\"\narbiter = \"m\"\nlocator = \"m\"\nperception = \"m\"\n\
+         [llm.retry]\nbase_delay_ms = 1\nmax_delay_ms = 5\n[llm.cache]\nmode = \"off\"\n\
+         [run]\ndataset = \"reverie\"\nsplit = \"val_unseen\"\nconcurrency = 4\n{extra}"
+    );
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn records(out: &Path) -> Vec<EpisodeRecord> {
+    std::fs::read_to_string(out.join("episodes.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+fn run(data: &Path, responder: Responder, extra: &str, limit: usize) -> (tempfile::TempDir, flexvln::pipeline::run::EvalSummary, MockServer) {
+    let server = MockServer::spawn(MockConfig { responder, ..Default::default() }).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), &server.base_url(), extra);
+    let opts = EvalOptions { config, out: dir.path().join("run"), limit: Some(limit), ..Default::default() };
+    let summary = eval(&DataRoot::at(data), &opts).unwrap();
+    (dir, summary, server)
+}
+
+/// A well-behaved model: one guidance, then `Finished!`.
+fn polite(body: &Value) -> String {
+    match role(body) {
+        "planner" if text_of(body, 1).contains("Navigation History:\n(none)") => {
+            "Thought: I should look around.\nDirection: Front\nGuidance: Go forward and stop.".into()
+        }
+        "planner" => "Thought: the target should be here.\nFinished!".into(),
+        "verifier" => "Feasible: Yes\nReason: the way is open.".into(),
+        "arbiter" => "A".into(),
+        "locator" => "Target: table".into(),
+        "perception" => "Position: a hallway".into(),
+        _ => "?".into(),
+    }
+}
+
+#[test]
+fn episodes_run_end_to_end_into_a_complete_run_directory() {
+    let Some(data) = shared_data() else { return };
+    if std::env::var_os("FLEXVLN_SKIP_MODEL_TESTS").is_some() {
+        return;
+    }
+    let (dir, s, server) = run(&data, Responder::from_fn(polite), "", 3);
+    assert_eq!(s.episodes, 3);
+    assert_eq!(s.end_reasons.get("finished"), Some(&3), "{:?}", s.end_reasons);
+    let out = dir.path().join("run");
+    for f in ["manifest.json", "episodes.jsonl", "ledger.jsonl", "submission.json", "metrics.json"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let manifest: Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["episodes"].as_array().unwrap().len(), 3);
+    assert_eq!(manifest["config_sha256"].as_str().unwrap().len(), 64);
+    assert!(manifest["prompts"]["planner/role"].is_string());
+    let recs = records(&out);
+    assert_eq!(recs.len(), 3);
+    for r in &recs {
+        assert_eq!(r.plans.len(), 1);
+        assert_eq!(r.plans[0].guidance, "Go forward and stop.");
+        assert_eq!(r.plans[0].feasible, Some(true));
+        assert_eq!(r.planner_calls, 2);
+        assert_eq!(r.target_phrase.as_deref(), Some("table"));
+        assert!(r.pred_obj_id.is_some());
+    }
+    // Calls by role: 2 planner, 1 verifier, 1 locator per episode, positions once per viewpoint.
+    let by_role = &s.ledger.by_role;
+    assert_eq!(by_role["planner"].calls, 6);
+    assert_eq!(by_role["verifier"].calls, 3);
+    assert_eq!(by_role["locator"].calls, 3);
+    assert!(by_role["perception"].calls >= 1);
+    assert_eq!(s.ledger.total.calls as usize, server.request_count());
+    // metrics.json is what `flexvln score` says of submission.json.
+    let m: Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    let o = flexvln(&["--data-dir", data.to_str().unwrap(), "score", "--dataset", "reverie", "--split", "val_unseen", "--allow-missing", "--json", out.join("submission.json").to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let scored: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(scored["sr"], m["sr"]);
+    assert_eq!(m["episodes"], 3);
+    // The planner saw the paper's observation text.
+    let first_plan = server.requests().into_iter().find(|r| role(&r.body) == "planner").unwrap();
+    let user = text_of(&first_plan.body, 1);
+    assert!(user.contains("Height off ground is") && user.contains("Objects in 3m:") && user.contains("A hallway."), "{user}");
+}
+
+#[test]
+fn an_infeasible_guidance_goes_back_to_the_planner_with_the_reason() {
+    let Some(data) = shared_data() else { return };
+    let verdicts = Arc::new(AtomicUsize::new(0));
+    let v = verdicts.clone();
+    let responder = Responder::from_fn(move |body| match role(body) {
+        "verifier" if v.fetch_add(1, Ordering::SeqCst) == 0 => "Feasible: No\nReason: a closed door blocks the way.".into(),
+        "planner" if text_of(body, 1).contains("not feasible") => "Thought: try elsewhere.\nDirection: Left\nGuidance: Turn left and stop.".into(),
+        "planner" if text_of(body, 1).contains("Navigation History:\n(none)") => "Thought: t.\nDirection: Front\nGuidance: Go forward and stop.".into(),
+        _ => polite(body),
+    });
+    let (dir, s, server) = run(&data, responder, "[locator]\nranker = \"none\"\n", 1);
+    assert_eq!(s.end_reasons.get("finished"), Some(&1), "{:?}", s.end_reasons);
+    let r = &records(&dir.path().join("run"))[0];
+    assert_eq!(r.plans.len(), 2);
+    assert_eq!((r.plans[0].feasible, r.plans[0].verdict_reason.as_deref()), (Some(false), Some("a closed door blocks the way.")));
+    assert!(r.plans[0].moves.is_empty(), "nothing is executed after an infeasible verdict");
+    assert_eq!((r.plans[1].guidance.as_str(), r.plans[1].direction.as_str()), ("Turn left and stop.", "left"));
+    let replans: Vec<String> = server.requests().iter().filter(|q| role(&q.body) == "planner").map(|q| text_of(&q.body, 1)).collect();
+    assert!(replans[1].contains("a closed door blocks the way"), "{}", replans[1]);
+    assert!(r.pred_obj_id.is_none(), "ranker = none: navigation only");
+}
+
+#[test]
+fn a_guidance_outside_the_action_space_is_reasked_and_unparseable_answers_end_the_episode() {
+    let Some(data) = shared_data() else { return };
+    let asked = Arc::new(AtomicUsize::new(0));
+    let a = asked.clone();
+    let responder = Responder::from_fn(move |body| match role(body) {
+        "planner" if a.fetch_add(1, Ordering::SeqCst) == 0 => "Thought: t.\nDirection: Front\nGuidance: Walk to the kitchen.".into(),
+        _ => polite(body),
+    });
+    let (_dir, s, server) = run(&data, responder, "[locator]\nranker = \"none\"\n", 1);
+    assert_eq!(s.end_reasons.get("finished"), Some(&1));
+    let planner: Vec<Value> = server.requests().into_iter().filter(|q| role(&q.body) == "planner").map(|q| q.body).collect();
+    // The re-ask carries the bad answer and the reason back.
+    let reask = planner[1]["messages"].as_array().unwrap();
+    assert_eq!(reask.len(), 4);
+    assert!(reask[3]["content"].as_str().unwrap().contains("does not start with an action phrase"));
+    assert_eq!(s.ledger.total.reasks, 1);
+
+    // A model that never answers in the format: the episode ends with the reason recorded.
+    let (dir, s, _server) = run(&data, Responder::from_fn(|body| if role(body) == "planner" { "I think we should go.".into() } else { polite(body) }), "[locator]\nranker = \"none\"\n[planner]\nmax_reasks = 1\n", 1);
+    assert_eq!(s.end_reasons.get("error"), Some(&1), "{:?}", s.end_reasons);
+    let r = &records(&dir.path().join("run"))[0];
+    assert!(r.error.as_deref().unwrap().contains("still unusable after 2 ask(s)"), "{:?}", r.error);
+    assert_eq!(r.trajectory.len(), 1, "the episode stays at its start");
+}
+
+#[test]
+fn budgets_end_episodes_with_their_reason() {
+    let Some(data) = shared_data() else { return };
+    // A planner that never finishes: the planner-call budget ends it.
+    let restless = Responder::from_fn(|body| match role(body) {
+        "planner" => "Thought: keep going.\nDirection: Front\nGuidance: Go forward.".into(),
+        _ => polite(body),
+    });
+    let (dir, s, _) = run(&data, restless, "[locator]\nranker = \"none\"\n[planner]\nmax_calls = 3\n[verifier]\nenabled = false\n", 2);
+    let errs: Vec<_> = records(&dir.path().join("run")).into_iter().filter_map(|r| r.error).collect();
+    assert_eq!(s.end_reasons.get("planner_budget"), Some(&2), "{:?} {errs:?}", s.end_reasons);
+    for r in records(&dir.path().join("run")) {
+        assert_eq!(r.planner_calls, 3);
+        assert!(r.plans.iter().all(|p| p.feasible.is_none()), "verifier disabled");
+        assert!(r.trajectory.len() > 1, "the followers moved");
+    }
+    assert!(!s.ledger.by_role.contains_key("verifier"));
+    // Disagreeing followers were arbitrated by the LLM, and every arbitration is recorded.
+    let arbitrations: u32 = records(&dir.path().join("run")).iter().map(|r| r.arbitrations).sum();
+    assert_eq!(s.ledger.by_role.get("arbiter").map(|t| t.calls as u32).unwrap_or(0), arbitrations);
+}
