@@ -149,6 +149,10 @@ struct MockArgs {
     /// Reply with this content instead of echoing the last user message
     #[arg(long)]
     reply: Option<String>,
+    /// Answer the FlexVLN pipeline's prompts with rule-based replies in their formats
+    /// (dry runs and benchmarks of `flexvln eval` without a model)
+    #[arg(long, conflicts_with = "reply")]
+    flexvln: bool,
 }
 
 #[derive(Args)]
@@ -442,6 +446,9 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
     cfg.rate_limit_headers = args.rpm.is_some() || args.tpm.is_some();
     if let Some(r) = args.reply {
         cfg.responder = Responder::fixed(r);
+    }
+    if args.flexvln {
+        cfg.responder = Responder::from_fn(flexvln::pipeline::scripted::reply);
     }
     let server = MockServer::spawn_on(cfg, args.port)?;
     println!("{}", server.base_url());

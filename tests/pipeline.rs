@@ -193,3 +193,33 @@ fn budgets_end_episodes_with_their_reason() {
     let arbitrations: u32 = records(&dir.path().join("run")).iter().map(|r| r.arbitrations).sum();
     assert_eq!(s.ledger.by_role.get("arbiter").map(|t| t.calls as u32).unwrap_or(0), arbitrations);
 }
+
+#[test]
+fn every_config_file_parses_and_names_a_model_for_each_role_it_uses() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_some_and(|e| e == "toml") {
+            let cfg = flexvln::llm::ExperimentConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
+            if p.file_name().unwrap().to_str().unwrap().starts_with("llm_") {
+                continue;
+            }
+            cfg.check_roles(&p).unwrap_or_else(|e| panic!("{e}"));
+            n += 1;
+        }
+    }
+    assert!(n >= 19, "the paper settings and the ablations: {n}");
+    let p = dir.join("ablation_no_verification.toml");
+    assert!(!flexvln::llm::ExperimentConfig::load(&p).unwrap().verifier.enabled);
+    // A pipeline key misspelt is an error naming it.
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("bad.toml");
+    std::fs::write(&bad, "[llm.models.m]\nmodel = \"x\"\n[follower]\nkeep_mapp = true\n").unwrap();
+    let err = flexvln::llm::ExperimentConfig::load(&bad).unwrap_err().to_string();
+    assert!(err.contains("bad.toml") && err.contains("keep_mapp"), "{err}");
+    std::fs::write(&bad, "[llm.models.m]\nmodel = \"x\"\n").unwrap();
+    let cfg = flexvln::llm::ExperimentConfig::load(&bad).unwrap();
+    let err = cfg.check_roles(&bad).unwrap_err().to_string();
+    assert!(err.contains("llm.roles.planner"), "{err}");
+}

@@ -4,3 +4,4 @@
 pub mod config;
 pub mod episode;
 pub mod run;
+pub mod scripted;
