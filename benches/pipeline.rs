@@ -66,4 +66,5 @@ fn main() {
         );
     }
     let _ = mock.kill();
+    let _ = mock.wait();
 }
