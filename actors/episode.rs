@@ -33,25 +33,12 @@ impl Actor for EpisodeActor {
 
     fn started(&mut self, ctx: &mut Self::Context) {
         let Some(ep) = self.episode.take() else { return ctx.stop() };
-        let fallback = (ep.instr_id.clone(), ep.scan.clone(), ep.instruction.clone(), ep.start.clone(), ep.heading);
+        let mut fallback = EpisodeRecord::new(&ep);
+        fallback.end_reason = "error".into();
+        fallback.error = Some("the episode's state machine panicked (a bug); recorded as an error".into());
         let fut = AssertUnwindSafe(run_episode(self.ctx.clone(), ep)).catch_unwind();
         ctx.spawn(fut.into_actor(self).map(move |result, act, ctx| {
-            let record = result.unwrap_or_else(|_| {
-                let (instr_id, scan, instruction, start, heading) = fallback;
-                EpisodeRecord {
-                    instr_id,
-                    scan,
-                    instruction,
-                    trajectory: vec![crate::benchmark::submission::Step { viewpoint: start, heading, elevation: 0.0 }],
-                    plans: Vec::new(),
-                    planner_calls: 0,
-                    arbitrations: 0,
-                    end_reason: "error".into(),
-                    error: Some("the episode's state machine panicked (a bug); recorded as an error".into()),
-                    target_phrase: None,
-                    pred_obj_id: None,
-                }
-            });
+            let record = result.unwrap_or(fallback);
             if let Some(tx) = act.done.take() {
                 let _ = tx.send(record);
             }

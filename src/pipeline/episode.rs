@@ -105,6 +105,23 @@ pub struct EpisodeRecord {
 }
 
 impl EpisodeRecord {
+    /// The record of an episode that has not moved yet.
+    pub fn new(ep: &Episode) -> EpisodeRecord {
+        EpisodeRecord {
+            instr_id: ep.instr_id.clone(),
+            scan: ep.scan.clone(),
+            instruction: ep.instruction.clone(),
+            trajectory: vec![Step { viewpoint: ep.start.clone(), heading: ep.heading, elevation: 0.0 }],
+            plans: Vec::new(),
+            planner_calls: 0,
+            arbitrations: 0,
+            end_reason: String::new(),
+            error: None,
+            target_phrase: None,
+            pred_obj_id: None,
+        }
+    }
+
     /// The official submission entry of this episode.
     pub fn entry(&self) -> Entry {
         let mut e = Entry::new(self.instr_id.clone(), self.trajectory.clone());
@@ -395,19 +412,7 @@ fn sector_offset(s: Sector) -> f64 {
 
 /// Run one episode to its record. Never fails: errors end the episode with a reason.
 pub async fn run_episode(ctx: Arc<PipelineContext>, ep: Episode) -> EpisodeRecord {
-    let mut rec = EpisodeRecord {
-        instr_id: ep.instr_id.clone(),
-        scan: ep.scan.clone(),
-        instruction: ep.instruction.clone(),
-        trajectory: vec![Step { viewpoint: ep.start.clone(), heading: ep.heading, elevation: 0.0 }],
-        plans: Vec::new(),
-        planner_calls: 0,
-        arbitrations: 0,
-        end_reason: String::new(),
-        error: None,
-        target_phrase: None,
-        pred_obj_id: None,
-    };
+    let mut rec = EpisodeRecord::new(&ep);
     let Some(graph) = ctx.graphs.get(&ep.scan).cloned() else {
         rec.end_reason = "error".into();
         rec.error = Some(format!("no graph loaded for scan {}", ep.scan));

@@ -59,21 +59,13 @@ pub fn describe(graph: &NavGraph, from: NodeIx, to: NodeIx, heading: f64, at_to:
         direction,
         turn_deg: turn.to_degrees(),
         distance_m: graph.distance(from, to),
-        text: capitalise_first(&text),
+        text: super::observation::capitalise(&text),
     }
 }
 
 /// Trajectory description #1 of a move.
 pub fn symbolic(m: &MoveText) -> String {
     format!("Turn {:.0} degrees. Move {:.1} meters.", m.turn_deg, m.distance_m)
-}
-
-fn capitalise_first(s: &str) -> String {
-    let mut c = s.chars();
-    match c.next() {
-        Some(f) => f.to_uppercase().collect::<String>() + c.as_str(),
-        None => String::new(),
-    }
 }
 
 /// Option letters of a multiple-choice question.

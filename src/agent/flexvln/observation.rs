@@ -69,7 +69,8 @@ pub fn from_annotations(graph: &NavGraph, ix: NodeIx, heading: f64, objects: &[O
     Observation { viewpoint: graph.id(ix).to_string(), height_m: floor_height(graph, ix), current_position, views }
 }
 
-fn capitalise(s: &str) -> String {
+/// `s` with its first letter in upper case.
+pub(crate) fn capitalise(s: &str) -> String {
     let mut c = s.chars();
     match c.next() {
         Some(f) => f.to_uppercase().collect::<String>() + c.as_str(),
