@@ -391,7 +391,7 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
     };
     let report = actix::System::new().block_on(async {
         let l = ledger.clone();
-        let gw_opts = flexvln::llm::GatewayOptions { max_usd: args.max_usd };
+        let gw_opts = flexvln::llm::GatewayOptions { max_usd: args.max_usd, ..Default::default() };
         let factory: flexvln::actors::gateway::GatewayFactory = std::sync::Arc::new(move || {
             flexvln::llm::Gateway::build(&llm, cache.clone(), l.clone(), &gw_opts)
         });

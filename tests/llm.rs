@@ -372,17 +372,21 @@ async fn the_budget_stops_new_calls_and_lets_in_flight_ones_finish() {
     let server = MockServer::spawn(MockConfig { latency: Latency::Fixed(Duration::from_millis(100)), ..Default::default() }).unwrap();
     server.set_default(Behaviour::WrongUsage { prompt_tokens: 10_000, completion_tokens: 0, cached_tokens: 0 });
     // $1 per million input tokens: each call costs $0.01.
-    let r = rig(&config(&server, |_| {}), CacheMode::Off, None, GatewayOptions { max_usd: Some(0.025) });
+    let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let r = rig(&config(&server, |_| {}), CacheMode::Off, None, GatewayOptions { max_usd: Some(0.025), in_flight: Some(in_flight.clone()) });
     let calls: Vec<_> = (0..6).map(|i| {
         let gw = r.gw.clone();
         tokio::spawn(async move { gw.chat(ask(&format!("q{i}"))).await })
     }).collect();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_eq!(in_flight.load(std::sync::atomic::Ordering::Relaxed), 6, "all six are at the provider");
     let mut ok = 0;
     for c in calls {
         ok += usize::from(c.await.unwrap().is_ok());
     }
     assert_eq!(ok, 6, "calls already admitted when the budget was crossed still finish");
     assert_eq!(r.ledger.summary().total.calls, 6, "nothing is lost from the ledger");
+    assert_eq!(in_flight.load(std::sync::atomic::Ordering::Relaxed), 0);
     match r.gw.chat(ask("one more")).await {
         Err(e @ LlmError::BudgetExhausted { .. }) => assert!(e.is_fatal() && e.to_string().contains("budget")),
         other => panic!("expected the budget to stop the call, got {other:?}"),

@@ -81,6 +81,29 @@ struct ModelRuntime {
 pub struct GatewayOptions {
     /// Overrides `llm.max_usd`.
     pub max_usd: Option<f64>,
+    /// Counts calls in flight at the provider (shared, so progress displays can read it and
+    /// it survives a gateway restart).
+    pub in_flight: Option<Arc<std::sync::atomic::AtomicUsize>>,
+}
+
+/// Decrements the in-flight counter when a call ends, however it ends.
+struct InFlight<'a>(Option<&'a std::sync::atomic::AtomicUsize>);
+
+impl<'a> InFlight<'a> {
+    fn enter(c: Option<&'a std::sync::atomic::AtomicUsize>) -> InFlight<'a> {
+        if let Some(c) = c {
+            c.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        InFlight(c)
+    }
+}
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        if let Some(c) = self.0 {
+            c.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
 }
 
 struct Inner {
@@ -90,6 +113,7 @@ struct Inner {
     cache: Arc<ResponseCache>,
     ledger: Arc<Ledger>,
     max_usd: Option<f64>,
+    in_flight: Option<Arc<std::sync::atomic::AtomicUsize>>,
     halted: Mutex<Option<LlmError>>,
 }
 
@@ -153,6 +177,7 @@ impl Gateway {
                 cache,
                 ledger,
                 max_usd: opts.max_usd.or(config.max_usd),
+                in_flight: opts.in_flight.clone(),
                 halted: Mutex::new(None),
             }),
         })
@@ -227,6 +252,7 @@ impl Gateway {
         let mut queue_wait = Duration::ZERO;
         let permit_wait = Instant::now();
         let _permit = m.in_flight.acquire().await.map_err(|_| LlmError::Unavailable)?;
+        let _counted = InFlight::enter(inner.in_flight.as_deref());
         queue_wait += permit_wait.elapsed();
         let body = request_body(&req, &m.cfg.model, temperature, max_tokens);
         let charge = tokens::estimate_prompt(&m.cfg, &req.messages) + u64::from(max_tokens);

@@ -148,7 +148,18 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     );
     let graphs: HashMap<_, _> = scoring.graphs.clone();
     let llm_cfg = config.llm.clone();
-    let gw_opts = GatewayOptions { max_usd: opts.max_usd };
+    let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let gw_opts = GatewayOptions { max_usd: opts.max_usd, in_flight: Some(in_flight.clone()) };
+    // Per-episode success as records arrive, for the progress line (same metric code).
+    let by_id: HashMap<String, crate::benchmark::Episode> = scoring.episodes.iter().map(|e| (e.instr_id.clone(), e.clone())).collect();
+    let success = |rec: &EpisodeRecord| -> Option<bool> {
+        let ep = by_id.get(&rec.instr_id)?;
+        let g = scoring.graphs.get(&ep.scan)?;
+        let mut path: Vec<_> = rec.trajectory.iter().filter_map(|s| g.ix(&s.viewpoint)).collect();
+        path.dedup();
+        let outcome = crate::benchmark::metrics::Outcome { path: &path, pred_obj_id: rec.pred_obj_id.as_deref(), obj_heading: None, obj_elevation: None };
+        crate::benchmark::metrics::evaluate(g, scoring.objects.as_deref(), ep, &outcome).ok()?.sr.map(|sr| sr > 0.5)
+    };
     let records: Vec<EpisodeRecord> = actix::System::new().block_on(async {
         let l = ledger.clone();
         let factory: GatewayFactory = Arc::new(move || Gateway::build(&llm_cfg, cache.clone(), l.clone(), &gw_opts));
@@ -164,7 +175,7 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
             })
             .buffer_unordered(concurrency);
         let mut out = Vec::with_capacity(total);
-        let mut successes = 0usize;
+        let (mut successes, mut scored) = (0usize, 0usize);
         while let Some(r) = stream.next().await {
             let rec = match r {
                 Ok(rec) => rec,
@@ -178,11 +189,19 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
                     tracing::error!(path = %episodes_path.display(), "cannot append to episodes.jsonl");
                 }
             }
-            if rec.end_reason == "finished" {
-                successes += 1;
+            if let Some(ok) = success(&rec) {
+                scored += 1;
+                successes += usize::from(ok);
             }
             let t = ledger.summary().total;
-            bar.set_message(format!("{successes} finished, {} calls, {} tokens, ${:.4}", t.calls, t.total_tokens(), t.cost_usd));
+            let sr = if scored > 0 { 100.0 * successes as f64 / scored as f64 } else { 0.0 };
+            bar.set_message(format!(
+                "SR {sr:.1}% | {} calls, {} tokens, ${:.4}, {} in flight",
+                t.calls,
+                t.total_tokens(),
+                t.cost_usd,
+                in_flight.load(std::sync::atomic::Ordering::Relaxed)
+            ));
             bar.inc(1);
             out.push(rec);
         }
