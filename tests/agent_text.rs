@@ -197,3 +197,36 @@ fn followers_propose_and_the_ensemble_agrees_or_asks_the_arbiter() {
         d => panic!("expected a disagreement, got {d:?}"),
     }
 }
+
+#[test]
+fn precomputed_observations_load_strictly_and_answer_by_heading_bucket() {
+    use flexvln::agent::flexvln::precomputed::{bucket, PrecomputedObservations};
+    assert_eq!((bucket(0.0), bucket(PI / 2.0), bucket(PI * 0.8), bucket(-0.2), bucket(2.0 * PI - 0.3)), (0, 90, 180, 0, 0));
+    let dir = tempfile::tempdir().unwrap();
+    let g = NavGraph::load("toy", &toy_scan(dir.path())).unwrap();
+    let views = r#"[{"sector": "front", "scene": "a bright kitchen", "objects": ["sink"]}, {"sector": "right", "objects": []},
+        {"sector": "back", "scene": "a hallway"}, {"sector": "left", "scene": "a window", "objects": ["plant", "chair"]}]"#.replace('\n', " ");
+    let p = dir.path().join("obs.jsonl");
+    std::fs::write(&p, format!("{{\"scan\": \"toy\", \"viewpoint\": \"a\", \"heading_deg\": 90, \"current_position\": \"a kitchen\", \"views\": {views}}}\n")).unwrap();
+    let pre = PrecomputedObservations::load(&p).unwrap();
+    assert_eq!(pre.len(), 1);
+    let o = pre.get(&g, g.ix("a").unwrap(), 1.4).unwrap();
+    assert_eq!(
+        o.text(),
+        "Height off ground is 0.0 meters. A kitchen. Front: a bright kitchen. Objects in 3m: sink. Right: Objects in 3m: none. \
+         Back: a hallway. Objects in 3m: none. Left: a window. Objects in 3m: plant, chair."
+    );
+    let err = pre.get(&g, g.ix("a").unwrap(), 0.0).unwrap_err();
+    assert!(err.contains("obs.jsonl") && err.contains("viewpoint a heading 0"), "{err}");
+    // Malformed records name the record and the field.
+    let bad = |line: &str| {
+        std::fs::write(&p, line).unwrap();
+        PrecomputedObservations::load(&p).unwrap_err().to_string()
+    };
+    let e = bad(&format!("{{\"scan\": \"toy\", \"viewpoint\": \"a\", \"heading_deg\": 45, \"views\": {views}}}"));
+    assert!(e.contains("record 0") && e.contains("heading_deg") && e.contains("0, 90, 180, 270"), "{e}");
+    let e = bad(r#"{"scan": "toy", "viewpoint": "a", "heading_deg": 0, "views": [{"sector": "up"}]}"#);
+    assert!(e.contains("views[0].sector"), "{e}");
+    let e = bad(r#"{"scan": "toy", "viewpoint": "a", "heading_deg": 0, "views": [{"sector": "front"}]}"#);
+    assert!(e.contains("four views"), "{e}");
+}

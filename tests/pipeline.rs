@@ -223,3 +223,27 @@ fn every_config_file_parses_and_names_a_model_for_each_role_it_uses() {
     let err = cfg.check_roles(&bad).unwrap_err().to_string();
     assert!(err.contains("llm.roles.planner"), "{err}");
 }
+
+#[test]
+fn the_precomputed_source_feeds_the_planner_and_a_missing_observation_ends_the_episode() {
+    let Some(data) = shared_data() else { return };
+    // The first REVERIE val_unseen episode's start, facing its start heading's bucket.
+    let eps = flexvln::benchmark::datasets::load(&DataRoot::at(&data), flexvln::benchmark::DatasetKind::Reverie, "val_unseen", None).unwrap();
+    let ep = &eps[0];
+    let b = flexvln::agent::flexvln::precomputed::bucket(ep.heading);
+    let server = MockServer::spawn(MockConfig { responder: Responder::from_fn(polite), ..Default::default() }).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let views = r#"[{"sector": "front", "scene": "a long dining table", "objects": ["table"]}, {"sector": "right"}, {"sector": "back"}, {"sector": "left"}]"#;
+    std::fs::write(dir.path().join("obs.jsonl"), format!("{{\"scan\": \"{}\", \"viewpoint\": \"{}\", \"heading_deg\": {b}, \"current_position\": \"a dining room\", \"views\": {views}}}\n", ep.scan, ep.start)).unwrap();
+    let config = write_config(dir.path(), &server.base_url(), "[perception]\nsource = \"precomputed\"\nfile = \"obs.jsonl\"\n[locator]\nranker = \"none\"\n");
+    let s = eval(&DataRoot::at(&data), &EvalOptions { config, out: dir.path().join("run"), limit: Some(1), ..Default::default() }).unwrap();
+    let first_plan = server.requests().into_iter().find(|r| role(&r.body) == "planner").unwrap();
+    assert!(text_of(&first_plan.body, 1).contains("A dining room. Front: a long dining table. Objects in 3m: table."));
+    assert!(!s.ledger.by_role.contains_key("perception"), "no position call with precomputed observations");
+    let r = &records(&dir.path().join("run"))[0];
+    // The followers moved on to a viewpoint the file does not cover: the episode ends there,
+    // with the reason, instead of inventing an observation.
+    assert!(r.trajectory.len() > 1, "{r:?}");
+    assert_eq!(r.end_reason, "error");
+    assert!(r.error.as_deref().unwrap().contains("no precomputed observation"), "{:?}", r.error);
+}

@@ -274,6 +274,9 @@ impl ExperimentConfig {
         if self.planner.max_calls == 0 {
             return Err(bad("planner.max_calls", "at least 1".into()));
         }
+        if self.perception.source == crate::pipeline::config::PerceptionSource::Precomputed && self.perception.file.is_none() {
+            return Err(bad("perception.file", "the observations file of the precomputed source".into()));
+        }
         if self.follower.max_moves == 0 {
             return Err(bad("follower.max_moves", "at least 1".into()));
         }
@@ -290,7 +293,7 @@ impl ExperimentConfig {
         if self.follower.ensemble == EnsembleMode::Arbiter {
             r.push("arbiter");
         }
-        if self.perception.position == PositionMode::Llm {
+        if self.perception.position == PositionMode::Llm && self.perception.source == crate::pipeline::config::PerceptionSource::Annotations {
             r.push("perception");
         }
         if self.locator.ranker != Ranker::None && self.run.dataset == crate::pipeline::config::DatasetName::Reverie {

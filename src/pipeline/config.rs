@@ -10,8 +10,9 @@
 //! seed = 0
 //!
 //! [perception]
-//! source = "annotations"      # REVERIE BBoxes.json objects (an oracle detector)
+//! source = "annotations"      # annotations: REVERIE BBoxes.json objects (an oracle detector); precomputed: `file`
 //! position = "llm"            # llm: one cached call per viewpoint infers the current position; planner: left to the planner
+//! # file = "observations.jsonl"  # the precomputed source's observations
 //!
 //! [planner]
 //! max_calls = 10
@@ -111,6 +112,9 @@ impl Default for RunConfig {
 pub enum PerceptionSource {
     #[default]
     Annotations,
+    /// Observations from a JSON-lines file (`perception.file`), see
+    /// [`crate::agent::flexvln::precomputed`].
+    Precomputed,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
@@ -128,6 +132,9 @@ pub struct PerceptionConfig {
     pub source: PerceptionSource,
     #[serde(default)]
     pub position: PositionMode,
+    /// The observations file of the `precomputed` source.
+    #[serde(default)]
+    pub file: Option<std::path::PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]

@@ -48,6 +48,8 @@ pub struct PipelineContext {
     pub objects: Arc<ObjectIndex>,
     pub gateway: Addr<LlmGatewayActor>,
     pub embedder: Option<Arc<TextEmbedder>>,
+    /// The `precomputed` perception source's observations.
+    pub precomputed: Option<Arc<crate::agent::flexvln::precomputed::PrecomputedObservations>>,
     /// Current position per (scan, viewpoint), inferred once per run.
     positions: Mutex<HashMap<(String, String), String>>,
 }
@@ -61,7 +63,7 @@ impl PipelineContext {
         gateway: Addr<LlmGatewayActor>,
         embedder: Option<Arc<TextEmbedder>>,
     ) -> PipelineContext {
-        PipelineContext { config, prompts, graphs, objects, gateway, embedder, positions: Mutex::new(HashMap::new()) }
+        PipelineContext { config, prompts, graphs, objects, gateway, embedder, precomputed: None, positions: Mutex::new(HashMap::new()) }
     }
 }
 
@@ -193,6 +195,9 @@ impl Runner<'_> {
 
     /// Step 1.
     async fn perceive(&self, ix: NodeIx, heading: f64) -> Result<Observation, Stop> {
+        if let Some(pre) = &self.ctx.precomputed {
+            return pre.get(self.graph, ix, heading).map_err(Stop::Other);
+        }
         let objects = self.ctx.objects.objects_at(&self.ep.scan, self.graph.id(ix));
         let mut obs = observation::from_annotations(self.graph, ix, heading, objects, None);
         if self.ctx.config.perception.position == PositionMode::Llm {

@@ -120,6 +120,14 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         }
         _ => None,
     };
+    let precomputed = match (&config.perception.source, &config.perception.file) {
+        (crate::pipeline::config::PerceptionSource::Precomputed, Some(f)) => {
+            // Relative to the experiment file.
+            let f = if f.is_relative() { opts.config.parent().unwrap_or(Path::new(".")).join(f) } else { f.clone() };
+            Some(Arc::new(crate::agent::flexvln::precomputed::PrecomputedObservations::load(&f)?))
+        }
+        _ => None,
+    };
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
     let manifest = json!({
         "config_file": opts.config.display().to_string(),
@@ -164,7 +172,9 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         let l = ledger.clone();
         let factory: GatewayFactory = Arc::new(move || Gateway::build(&llm_cfg, cache.clone(), l.clone(), &gw_opts));
         let gateway = LlmGatewayActor::start_supervised(factory);
-        let ctx = Arc::new(PipelineContext::new(config.clone(), prompts.clone(), graphs, objects.clone(), gateway, embedder));
+        let mut pc = PipelineContext::new(config.clone(), prompts.clone(), graphs, objects.clone(), gateway, embedder);
+        pc.precomputed = precomputed;
+        let ctx = Arc::new(pc);
         let mut stream = futures::stream::iter(episodes.clone())
             .map(|ep| {
                 let ctx = ctx.clone();

@@ -4,6 +4,7 @@
 //!
 //! - [`observation`]: Step 1's observation text from annotated objects (the `annotations`
 //!   perception source).
+//! - [`precomputed`]: Step 1's `precomputed` source (observations made offline).
 //! - [`describe`]: moves as text: the candidate actions of the arbiter's multiple-choice
 //!   question and the navigation history (trajectory descriptions #1 and #2).
 //! - [`planner`]: Step 2's strict parser (Thought / Direction / Guidance, or `Finished!`) and
@@ -19,4 +20,5 @@ pub mod follower;
 pub mod locator;
 pub mod observation;
 pub mod planner;
+pub mod precomputed;
 pub mod verifier;
