@@ -473,6 +473,7 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
         concurrency: args.concurrency,
         max_usd: args.max_usd,
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        chaos: None,
     };
     let s = flexvln::pipeline::run::eval(root, &opts)?;
     if args.json {
@@ -482,6 +483,9 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
         println!("{} episodes in {:.1} s -> {}", s.episodes, s.wall_s, s.out.display());
         println!("metrics: {}", s.metrics);
         println!("end reasons: {:?}", s.end_reasons);
+        if s.model_restarts > 0 {
+            println!("model actors restarted {} time(s)", s.model_restarts);
+        }
         println!("LLM: {} calls ({} cache hits), {} tokens, ${:.4}, {:.1} s inference", t.calls, t.cache_hits, t.total_tokens(), t.cost_usd, t.inference_s);
         print!("{}", s.ledger.table());
     }

@@ -247,3 +247,62 @@ fn the_precomputed_source_feeds_the_planner_and_a_missing_observation_ends_the_e
     assert_eq!(r.end_reason, "error");
     assert!(r.error.as_deref().unwrap().contains("no precomputed observation"), "{:?}", r.error);
 }
+
+#[actix::test]
+async fn each_model_actor_is_restarted_after_a_crash() {
+    use flexvln::actors::models::{Follow, FollowerActor, FollowerFactory, InjectPanic, PerceptionActor, Perceive, Restarts, EnsembleActor, Propose};
+    use flexvln::agent::flexvln::follower::{Follower, KeywordFollower};
+    use flexvln::benchmark::objects::ObjectIndex;
+    use flexvln::env::NavGraph;
+    use std::collections::HashMap;
+    let dir = tempfile::tempdir().unwrap();
+    let g = Arc::new(NavGraph::load("toy", &crate::support::toy_scan(dir.path())).unwrap());
+    let graphs = Arc::new(HashMap::from([("toy".to_string(), g.clone())]));
+    let objects = Arc::new(ObjectIndex::default());
+    let perception = PerceptionActor::start_supervised(graphs.clone(), objects.clone(), None);
+    let a = g.ix("a").unwrap();
+    let ask = || Perceive { scan: "toy".into(), viewpoint: a, heading: 0.0 };
+    assert!(perception.send(ask()).await.unwrap().is_ok());
+    perception.send(InjectPanic).await.unwrap();
+    assert!(perception.send(ask()).await.unwrap().is_ok(), "served again after the restart");
+    assert_eq!(perception.send(Restarts).await.unwrap(), 1);
+
+    let preset = KeywordFollower::presets().remove(0);
+    let factory: FollowerFactory = Arc::new(move || Box::new(preset.clone()) as Box<dyn Follower>);
+    let follower = FollowerActor::start_supervised(factory, graphs.clone(), objects.clone());
+    let ensemble = EnsembleActor::start_supervised(vec![follower.clone()]);
+    let step = Follow { scan: "toy".into(), current: a, heading: 0.0, guidance: "Turn right and stop".into(), moves: 0, visited: vec![a] };
+    follower.send(InjectPanic).await.unwrap();
+    ensemble.send(InjectPanic).await.unwrap();
+    let proposals = ensemble.send(Propose(step.clone())).await.unwrap().unwrap();
+    assert_eq!(proposals.len(), 1);
+    assert_eq!((follower.send(Restarts).await.unwrap(), ensemble.send(Restarts).await.unwrap()), (1, 1));
+}
+
+#[test]
+fn a_run_survives_every_model_actor_crashing_mid_run() {
+    let Some(data) = shared_data() else { return };
+    if std::env::var_os("FLEXVLN_SKIP_MODEL_TESTS").is_some() {
+        return;
+    }
+    let server = MockServer::spawn(MockConfig { responder: Responder::from_fn(polite), latency: flexvln::llm::mock::Latency::Fixed(std::time::Duration::from_millis(20)), ..Default::default() }).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), &server.base_url(), "");
+    let opts = EvalOptions {
+        config,
+        out: dir.path().join("run"),
+        limit: Some(8),
+        concurrency: Some(4),
+        chaos: Some(flexvln::pipeline::run::ChaosPlan { every: std::time::Duration::from_millis(60), times: 4 }),
+        ..Default::default()
+    };
+    let s = eval(&DataRoot::at(&data), &opts).unwrap();
+    assert_eq!(s.episodes, 8, "every episode is accounted for");
+    let recs = records(&dir.path().join("run"));
+    let ids: std::collections::BTreeSet<_> = recs.iter().map(|r| r.instr_id.clone()).collect();
+    assert_eq!(ids.len(), 8);
+    assert_eq!(s.end_reasons.get("finished"), Some(&8), "{:?} {:?}", s.end_reasons, recs.iter().filter_map(|r| r.error.clone()).collect::<Vec<_>>());
+    assert!(dir.path().join("run/metrics.json").is_file());
+    // Every kind crashed at least once (3 followers + perception + ensemble + locator + gateway).
+    assert!(s.model_restarts >= 7, "only {} restarts", s.model_restarts);
+}

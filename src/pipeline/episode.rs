@@ -13,8 +13,12 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use crate::actors::gateway::{Chat, LlmGatewayActor};
+use crate::actors::models::{
+    EmbedderFactory, EnsembleActor, Follow, FollowerActor, FollowerFactory, LocatorActor, ModelError, PerceptionActor, Perceive, Propose, Rank,
+};
+use crate::agent::flexvln::precomputed::PrecomputedObservations;
 use crate::agent::flexvln::describe::{self, MoveText, Surroundings};
-use crate::agent::flexvln::follower::{decide, summed, Choice, Decision, Follower, FollowerInput, KeywordFollower, Proposal};
+use crate::agent::flexvln::follower::{decide, summed, Choice, Decision, Follower, KeywordFollower, Proposal};
 use crate::agent::flexvln::observation::{self, Observation};
 use crate::agent::flexvln::planner::{self, PlannerOutput};
 use crate::agent::flexvln::{arbiter, locator, verifier};
@@ -26,7 +30,6 @@ use crate::env::geometry::{self, Sector};
 use crate::env::{NavGraph, NodeIx};
 use crate::llm::reask::{ask_parsed, AskError};
 use crate::llm::{ChatReply, ChatRequest, ExperimentConfig, LlmError, Message};
-use crate::models::embedding::{rank, TextEmbedder};
 use crate::pipeline::config::{EnsembleMode, HistoryMode, PositionMode, Ranker};
 use crate::prompts::{PromptError, PromptSet};
 
@@ -44,26 +47,70 @@ pub const PRINCIPLE: [&str; 6] = [
 pub struct PipelineContext {
     pub config: ExperimentConfig,
     pub prompts: PromptSet,
-    pub graphs: HashMap<String, Arc<NavGraph>>,
+    pub graphs: Arc<HashMap<String, Arc<NavGraph>>>,
     pub objects: Arc<ObjectIndex>,
-    pub gateway: Addr<LlmGatewayActor>,
-    pub embedder: Option<Arc<TextEmbedder>>,
-    /// The `precomputed` perception source's observations.
-    pub precomputed: Option<Arc<crate::agent::flexvln::precomputed::PrecomputedObservations>>,
+    pub models: ModelActors,
     /// Current position per (scan, viewpoint), inferred once per run.
     positions: Mutex<HashMap<(String, String), String>>,
 }
 
-impl PipelineContext {
-    pub fn new(
-        config: ExperimentConfig,
-        prompts: PromptSet,
-        graphs: HashMap<String, Arc<NavGraph>>,
-        objects: Arc<ObjectIndex>,
+/// The supervised actors the episodes call.
+#[derive(Clone)]
+pub struct ModelActors {
+    pub gateway: Addr<LlmGatewayActor>,
+    pub perception: Addr<PerceptionActor>,
+    pub followers: Vec<Addr<FollowerActor>>,
+    pub ensemble: Addr<EnsembleActor>,
+    pub locator: Option<Addr<LocatorActor>>,
+}
+
+impl ModelActors {
+    /// Start the model actors (in the current actix system). Followers are the built-in
+    /// keyword presets; the locator is started only when `embedder` is given.
+    pub fn start(
         gateway: Addr<LlmGatewayActor>,
-        embedder: Option<Arc<TextEmbedder>>,
-    ) -> PipelineContext {
-        PipelineContext { config, prompts, graphs, objects, gateway, embedder, precomputed: None, positions: Mutex::new(HashMap::new()) }
+        graphs: Arc<HashMap<String, Arc<NavGraph>>>,
+        objects: Arc<ObjectIndex>,
+        precomputed: Option<Arc<PrecomputedObservations>>,
+        embedder: Option<EmbedderFactory>,
+    ) -> ModelActors {
+        let perception = PerceptionActor::start_supervised(graphs.clone(), objects.clone(), precomputed);
+        let followers: Vec<Addr<FollowerActor>> = KeywordFollower::presets()
+            .into_iter()
+            .map(|preset| {
+                let factory: FollowerFactory = Arc::new(move || Box::new(preset.clone()) as Box<dyn Follower>);
+                FollowerActor::start_supervised(factory, graphs.clone(), objects.clone())
+            })
+            .collect();
+        let ensemble = EnsembleActor::start_supervised(followers.clone());
+        let locator = embedder.map(LocatorActor::start_supervised);
+        ModelActors { gateway, perception, followers, ensemble, locator }
+    }
+}
+
+/// Send to a supervised model actor, again (a few times) while it restarts after a crash.
+async fn ask_actor<A, M, T>(addr: &Addr<A>, make: impl Fn() -> M) -> Result<T, ModelError>
+where
+    A: actix::Actor<Context = actix::Context<A>> + actix::Handler<M>,
+    M: actix::Message<Result = Result<T, ModelError>> + Send + 'static,
+    T: Send + 'static,
+{
+    let mut last = ModelError::Crashed("model");
+    for attempt in 0..5u64 {
+        match addr.send(make()).await {
+            Ok(Ok(v)) => return Ok(v),
+            Ok(Err(e @ ModelError::Failed(_))) => return Err(e),
+            Ok(Err(e)) => last = e,
+            Err(_) => {}
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(25 * (attempt + 1))).await;
+    }
+    Err(last)
+}
+
+impl PipelineContext {
+    pub fn new(config: ExperimentConfig, prompts: PromptSet, graphs: Arc<HashMap<String, Arc<NavGraph>>>, objects: Arc<ObjectIndex>, models: ModelActors) -> PipelineContext {
+        PipelineContext { config, prompts, graphs, objects, models, positions: Mutex::new(HashMap::new()) }
     }
 }
 
@@ -141,6 +188,8 @@ enum Stop {
     #[error("{0}")]
     Prompt(#[from] PromptError),
     #[error("{0}")]
+    Model(#[from] ModelError),
+    #[error("{0}")]
     Other(String),
 }
 
@@ -178,7 +227,7 @@ impl Runner<'_> {
     }
 
     async fn ask<T>(&self, req: ChatRequest, max_reasks: u32, parse: impl Fn(&str) -> Result<T, String>) -> Result<T, Stop> {
-        let gw = self.ctx.gateway.clone();
+        let gw = self.ctx.models.gateway.clone();
         let (v, _) = ask_parsed(move |q| { let gw = gw.clone(); async move { chat(&gw, q).await } }, req, max_reasks, parse).await?;
         Ok(v)
     }
@@ -195,12 +244,10 @@ impl Runner<'_> {
 
     /// Step 1.
     async fn perceive(&self, ix: NodeIx, heading: f64) -> Result<Observation, Stop> {
-        if let Some(pre) = &self.ctx.precomputed {
-            return pre.get(self.graph, ix, heading).map_err(Stop::Other);
-        }
+        let scan = self.ep.scan.clone();
+        let mut obs = ask_actor(&self.ctx.models.perception, || Perceive { scan: scan.clone(), viewpoint: ix, heading }).await?;
         let objects = self.ctx.objects.objects_at(&self.ep.scan, self.graph.id(ix));
-        let mut obs = observation::from_annotations(self.graph, ix, heading, objects, None);
-        if self.ctx.config.perception.position == PositionMode::Llm {
+        if self.ctx.config.perception.position == PositionMode::Llm && self.ctx.config.perception.source == crate::pipeline::config::PerceptionSource::Annotations {
             let key = (self.ep.scan.clone(), self.graph.id(ix).to_string());
             let known = self.ctx.positions.lock().unwrap_or_else(|p| p.into_inner()).get(&key).cloned();
             let position = match known {
@@ -262,7 +309,6 @@ impl Runner<'_> {
         let mut planner_names: Vec<&str> = PRINCIPLE.to_vec();
         planner_names.push("planner/user");
         let planner_hash = p.hash_of(&planner_names)?;
-        let mut followers: Vec<KeywordFollower> = KeywordFollower::presets();
         loop {
             if rec.planner_calls >= cfg.planner.max_calls {
                 rec.end_reason = "planner_budget".into();
@@ -319,9 +365,8 @@ impl Runner<'_> {
             }
             let mut guidance_moves: Vec<MoveText> = Vec::new();
             for m in 0..cfg.follower.max_moves {
-                let objects_at = |n: NodeIx| self.object_names(n);
-                let input = FollowerInput { graph: self.graph, current: cur, heading, guidance: &follow_text, moves: m, visited: &visited, objects_at: &objects_at };
-                let proposals: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input)).collect();
+                let step = Follow { scan: self.ep.scan.clone(), current: cur, heading, guidance: follow_text.clone(), moves: m, visited: visited.clone() };
+                let proposals: Vec<Proposal> = ask_actor(&self.ctx.models.ensemble, || Propose(step.clone())).await?;
                 let (choice, how) = match cfg.follower.ensemble {
                     EnsembleMode::Summed => (summed(&proposals), "summed"),
                     EnsembleMode::Arbiter => match decide(&proposals) {
@@ -384,11 +429,11 @@ impl Runner<'_> {
         let target = self.ask(req, self.ctx.config.locator.max_reasks, |s| locator::parse(s).map_err(|e| e.to_string())).await?;
         let last = rec.trajectory.last().map(|s| s.viewpoint.clone()).unwrap_or_else(|| self.ep.start.clone());
         let here: Vec<_> = self.ctx.objects.objects_at(&self.ep.scan, &last).to_vec();
-        rec.pred_obj_id = Some(match (here.is_empty(), &self.ctx.embedder) {
+        rec.pred_obj_id = Some(match (here.is_empty(), &self.ctx.models.locator) {
             (true, _) => "-1".into(),
-            (false, Some(emb)) => {
-                let names: Vec<&str> = here.iter().map(|o| o.name.as_str()).collect();
-                let ranked = rank(emb, &target, &names).map_err(|e| Stop::Other(format!("locator embedding: {e}")))?;
+            (false, Some(locator)) => {
+                let names: Vec<String> = here.iter().map(|o| o.name.clone()).collect();
+                let ranked = ask_actor(locator, || Rank { target: target.clone(), candidates: names.clone() }).await?;
                 here[ranked.first().map(|r| r.0).unwrap_or(0)].obj_id.clone()
             }
             (false, None) => return Err(Stop::Other("the locator needs the embedding model (scripts/setup_models.sh)".into())),

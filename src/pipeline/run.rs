@@ -26,7 +26,7 @@ use crate::llm::cache::ResponseCache;
 use crate::llm::{ExperimentConfig, Gateway, GatewayOptions, Ledger};
 use crate::models::embedding::TextEmbedder;
 use crate::pipeline::config::Ranker;
-use crate::pipeline::episode::{EpisodeRecord, PipelineContext};
+use crate::pipeline::episode::{EpisodeRecord, ModelActors, PipelineContext};
 use crate::prompts::PromptSet;
 
 #[derive(Debug, thiserror::Error)]
@@ -64,6 +64,36 @@ pub struct EvalOptions {
     pub concurrency: Option<usize>,
     pub max_usd: Option<f64>,
     pub progress: bool,
+    /// Crash test: inject panics into every model actor during the run.
+    #[doc(hidden)]
+    pub chaos: Option<ChaosPlan>,
+}
+
+/// When and how often the crash test makes the model actors panic.
+#[doc(hidden)]
+#[derive(Debug, Clone, Copy)]
+pub struct ChaosPlan {
+    pub every: std::time::Duration,
+    pub times: u32,
+}
+
+/// Every `plan.every`, make each model actor (and the gateway) panic once.
+fn spawn_chaos(models: ModelActors, plan: ChaosPlan) {
+    use crate::actors::models::InjectPanic;
+    actix::spawn(async move {
+        for _ in 0..plan.times {
+            tokio::time::sleep(plan.every).await;
+            models.perception.do_send(InjectPanic);
+            for f in &models.followers {
+                f.do_send(InjectPanic);
+            }
+            models.ensemble.do_send(InjectPanic);
+            if let Some(l) = &models.locator {
+                l.do_send(InjectPanic);
+            }
+            models.gateway.do_send(crate::actors::gateway::InjectPanic);
+        }
+    });
 }
 
 /// What a finished run reports.
@@ -75,6 +105,21 @@ pub struct EvalSummary {
     pub ledger: crate::llm::LedgerSummary,
     pub end_reasons: std::collections::BTreeMap<String, usize>,
     pub wall_s: f64,
+    /// Restarts of the supervised model actors and the gateway during the run.
+    pub model_restarts: u32,
+}
+
+/// Total restarts of the model actors and the gateway.
+async fn restarts(m: &ModelActors) -> u32 {
+    use crate::actors::models::Restarts;
+    let mut n = m.perception.send(Restarts).await.unwrap_or(0) + m.ensemble.send(Restarts).await.unwrap_or(0);
+    for f in &m.followers {
+        n += f.send(Restarts).await.unwrap_or(0);
+    }
+    if let Some(l) = &m.locator {
+        n += l.send(Restarts).await.unwrap_or(0);
+    }
+    n + m.gateway.send(crate::actors::gateway::Status).await.map(|s| s.restarts).unwrap_or(0)
 }
 
 /// Write `bytes` to `path` atomically.
@@ -114,9 +159,12 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     if let Some(n) = opts.limit {
         episodes.truncate(n);
     }
-    let embedder = match (config.locator.ranker, kind) {
+    let embedder: Option<crate::actors::models::EmbedderFactory> = match (config.locator.ranker, kind) {
         (Ranker::Minilm, crate::benchmark::DatasetKind::Reverie) => {
-            Some(Arc::new(TextEmbedder::load(&TextEmbedder::default_dir()).map_err(|e| EvalError::Embedding(e.to_string()))?))
+            // Load once here so that a missing model is an error before any episode runs;
+            // the actor reuses it, and reloads only after a crash.
+            let first = Arc::new(TextEmbedder::load(&TextEmbedder::default_dir()).map_err(|e| EvalError::Embedding(e.to_string()))?);
+            Some(Arc::new(move || Ok(first.clone())))
         }
         _ => None,
     };
@@ -154,7 +202,7 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} episodes {msg} [{elapsed_precise}]").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let graphs: HashMap<_, _> = scoring.graphs.clone();
+    let graphs: Arc<HashMap<_, _>> = Arc::new(scoring.graphs.clone());
     let llm_cfg = config.llm.clone();
     let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let gw_opts = GatewayOptions { max_usd: opts.max_usd, in_flight: Some(in_flight.clone()) };
@@ -168,13 +216,15 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         let outcome = crate::benchmark::metrics::Outcome { path: &path, pred_obj_id: rec.pred_obj_id.as_deref(), obj_heading: None, obj_elevation: None };
         crate::benchmark::metrics::evaluate(g, scoring.objects.as_deref(), ep, &outcome).ok()?.sr.map(|sr| sr > 0.5)
     };
-    let records: Vec<EpisodeRecord> = actix::System::new().block_on(async {
+    let (records, model_restarts): (Vec<EpisodeRecord>, u32) = actix::System::new().block_on(async {
         let l = ledger.clone();
         let factory: GatewayFactory = Arc::new(move || Gateway::build(&llm_cfg, cache.clone(), l.clone(), &gw_opts));
         let gateway = LlmGatewayActor::start_supervised(factory);
-        let mut pc = PipelineContext::new(config.clone(), prompts.clone(), graphs, objects.clone(), gateway, embedder);
-        pc.precomputed = precomputed;
-        let ctx = Arc::new(pc);
+        let models = ModelActors::start(gateway, graphs.clone(), objects.clone(), precomputed, embedder);
+        if let Some(plan) = &opts.chaos {
+            spawn_chaos(models.clone(), *plan);
+        }
+        let ctx = Arc::new(PipelineContext::new(config.clone(), prompts.clone(), graphs, objects.clone(), models.clone()));
         let mut stream = futures::stream::iter(episodes.clone())
             .map(|ep| {
                 let ctx = ctx.clone();
@@ -215,8 +265,11 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
             bar.inc(1);
             out.push(rec);
         }
-        out
+        (out, restarts(&models).await)
     });
+    if model_restarts > 0 {
+        tracing::warn!(model_restarts, "model actors were restarted during the run");
+    }
     bar.finish_and_clear();
     ledger.flush()?;
     // Submission in split order, metrics by the scorer.
@@ -240,5 +293,5 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     for r in &records {
         *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
     }
-    Ok(EvalSummary { out: opts.out.clone(), episodes: records.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64() })
+    Ok(EvalSummary { out: opts.out.clone(), episodes: records.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts })
 }
