@@ -37,11 +37,32 @@ enum Command {
     Episodes(EpisodesArgs),
     /// Run a split with the FlexVLN pipeline into a run directory
     Eval(EvalArgs),
+    /// Run the vlm perception source offline and write a precomputed observations file
+    Perceive(PerceiveArgs),
     /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
     Llm {
         #[command(subcommand)]
         cmd: LlmCommand,
     },
+}
+
+#[derive(Args)]
+struct PerceiveArgs {
+    /// An experiment file with perception.source = "vlm"
+    #[arg(long, value_name = "FILE")]
+    config: PathBuf,
+    /// Output JSON-lines file (the precomputed source's format)
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
+    /// Only these scans (comma-separated; default: the config's split's scans)
+    #[arg(long, value_delimiter = ',')]
+    scans: Option<Vec<String>>,
+    /// At most this many viewpoints (four heading buckets each)
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Perceptions in flight
+    #[arg(long, default_value_t = 16)]
+    concurrency: usize,
 }
 
 #[derive(Args)]
@@ -236,6 +257,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Baseline(args) => run_baseline(&root, args),
         Command::Episodes(args) => episodes(&root, args),
         Command::Eval(args) => run_eval(&root, args),
+        Command::Perceive(args) => {
+            let opts = flexvln::pipeline::perceive::PerceiveOptions {
+                config: args.config,
+                out: args.out.clone(),
+                scans: args.scans,
+                limit: args.limit,
+                concurrency: args.concurrency,
+            };
+            let n = flexvln::pipeline::perceive::perceive(&root, &opts)?;
+            println!("{n} observations written to {}", args.out.display());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Llm { cmd } => match cmd {
             LlmCommand::Bench(args) => llm_bench(args),
             LlmCommand::Ledger { file, json } => llm_ledger(&file, json),

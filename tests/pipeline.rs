@@ -306,3 +306,84 @@ fn a_run_survives_every_model_actor_crashing_mid_run() {
     // Every kind crashed at least once (3 followers + perception + ensemble + locator + gateway).
     assert!(s.model_restarts >= 7, "only {} restarts", s.model_restarts);
 }
+
+/// A toy data root (the toy scan, one REVERIE episode, objects) and solid-colour skyboxes.
+fn toy_vlm_root(dir: &Path) -> (PathBuf, PathBuf) {
+    let data = dir.join("data");
+    crate::support::toy_scan(&data);
+    std::fs::create_dir_all(data.join("reverie")).unwrap();
+    std::fs::write(
+        data.join("reverie/BBoxes.json"),
+        r#"{"toy_c": {"7": {"name": "sofa", "visible_pos": [12], "bbox2d": [[0,0,1,1]]}}, "toy_b": {"8": {"name": "lamp", "visible_pos": [15], "bbox2d": [[0,0,1,1]]}}}"#,
+    )
+    .unwrap();
+    std::fs::write(data.join("reverie/REVERIE_toy.json"), r#"[{"id": "1_7", "scan": "toy", "path": ["a", "b", "c"], "heading": 0.0, "objId": 7, "instructions": ["Find the sofa"]}]"#).unwrap();
+    let images = dir.join("images");
+    let sky = images.join("toy/matterport_skybox_images");
+    std::fs::create_dir_all(&sky).unwrap();
+    let colours = [[250u8, 250, 250], [220, 30, 30], [30, 200, 30], [30, 30, 220], [230, 230, 30], [20, 20, 20]];
+    for vp in ["a", "b", "c", "d", "e"] {
+        for (i, c) in colours.iter().enumerate() {
+            let img = image::RgbImage::from_pixel(64, 64, image::Rgb(*c));
+            img.save(sky.join(format!("{vp}_skybox{i}_sami.jpg"))).unwrap();
+        }
+    }
+    (data, images)
+}
+
+/// Answers the vlm rounds; the rest as `polite`.
+fn vlm_polite(body: &Value) -> String {
+    let sys = text_of(body, 0);
+    if sys.contains("indoor robot sees") {
+        let n = body["messages"].as_array().map(Vec::len).unwrap_or(0);
+        if n >= 4 {
+            return "Position: a colourful room".into();
+        }
+        let images = body["messages"][1]["content"].as_array().map(|p| p.iter().filter(|x| x["type"] == "image_url").count()).unwrap_or(0);
+        return if images == 4 { "Front: a red wall.\nRight: a green wall.\nBack: a blue wall.\nLeft: a yellow wall.".into() } else { format!("got {images} images") };
+    }
+    polite(body)
+}
+
+#[test]
+fn the_vlm_source_renders_views_talks_twice_and_feeds_planner_verifier_and_perceive() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, images) = toy_vlm_root(dir.path());
+    let server = MockServer::spawn(MockConfig { responder: Responder::from_fn(vlm_polite), ..Default::default() }).unwrap();
+    let extra = format!(
+        "[perception]\nsource = \"vlm\"\nimages = \"{}\"\nimage_size = 64\n[locator]\nranker = \"none\"\n",
+        images.display()
+    );
+    let config = write_config(dir.path(), &server.base_url(), &extra).to_string_lossy().into_owned();
+    let text = std::fs::read_to_string(&config).unwrap().replace("split = \"val_unseen\"", "split = \"toy\"");
+    std::fs::write(&config, text).unwrap();
+    // eval with the live source.
+    let s = eval(&DataRoot::at(&data), &EvalOptions { config: PathBuf::from(&config), out: dir.path().join("run"), ..Default::default() }).unwrap();
+    assert_eq!(s.end_reasons.get("finished"), Some(&1), "{:?} {:?}", s.end_reasons, records(&dir.path().join("run"))[0].error);
+    let reqs = server.requests();
+    let plan = reqs.iter().find(|r| role(&r.body) == "planner").unwrap();
+    let user = text_of(&plan.body, 1);
+    // Heading 0: face 1 (red) ahead, face 2 (green) to the right, and so on.
+    assert!(user.contains("A colourful room. Front: a red wall. Objects in 3m: none. Right: a green wall."), "{user}");
+    let verify = reqs.iter().find(|r| role(&r.body) == "verifier").unwrap();
+    let parts = verify.body["messages"][1]["content"].as_array().expect("text + image");
+    assert!(parts.iter().any(|p| p["image_url"]["url"].as_str().is_some_and(|u| u.starts_with("data:image/jpeg;base64,"))));
+    // Two rounds for the start viewpoint, memoised across the planner and the verifier.
+    let rounds = reqs.iter().filter(|r| text_of(&r.body, 0).contains("indoor robot sees")).count();
+    assert!(rounds >= 2 && rounds % 2 == 0, "{rounds}");
+
+    // perceive writes what the precomputed source reads.
+    let out = dir.path().join("obs.jsonl");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_flexvln"))
+        .args(["--data-dir", data.to_str().unwrap(), "perceive", "--config", &config, "--out", out.to_str().unwrap(), "--scans", "toy", "--concurrency", "4"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let pre = flexvln::agent::flexvln::precomputed::PrecomputedObservations::load(&out).unwrap();
+    assert_eq!(pre.len(), 5 * 4, "five viewpoints, four headings each");
+    let g = flexvln::env::NavGraph::load("toy", &data.join("connectivity/toy_connectivity.json")).unwrap();
+    let back = pre.get(&g, g.ix("b").unwrap(), std::f64::consts::PI).unwrap();
+    assert!(back.text().contains("Front: a red wall"), "the describer answers the same for every heading: {}", back.text());
+    assert_eq!(back.views[0].objects, Vec::<String>::new());
+}

@@ -277,6 +277,12 @@ impl ExperimentConfig {
         if self.perception.source == crate::pipeline::config::PerceptionSource::Precomputed && self.perception.file.is_none() {
             return Err(bad("perception.file", "the observations file of the precomputed source".into()));
         }
+        if self.perception.source == crate::pipeline::config::PerceptionSource::Vlm && self.perception.images.is_none() {
+            return Err(bad("perception.images", "the MP3D skybox root of the vlm source".into()));
+        }
+        if !(32..=2048).contains(&self.perception.image_size) {
+            return Err(bad("perception.image_size", "a view size between 32 and 2048 pixels".into()));
+        }
         if self.follower.max_moves == 0 {
             return Err(bad("follower.max_moves", "at least 1".into()));
         }
@@ -293,7 +299,10 @@ impl ExperimentConfig {
         if self.follower.ensemble == EnsembleMode::Arbiter {
             r.push("arbiter");
         }
-        if self.perception.position == PositionMode::Llm && self.perception.source == crate::pipeline::config::PerceptionSource::Annotations {
+        let source = self.perception.source;
+        if source == crate::pipeline::config::PerceptionSource::Vlm
+            || (self.perception.position == PositionMode::Llm && source == crate::pipeline::config::PerceptionSource::Annotations)
+        {
             r.push("perception");
         }
         if self.locator.ranker != Ranker::None && self.run.dataset == crate::pipeline::config::DatasetName::Reverie {

@@ -16,7 +16,9 @@ use crate::actors::gateway::{Chat, LlmGatewayActor};
 use crate::actors::models::{
     EmbedderFactory, EnsembleActor, Follow, FollowerActor, FollowerFactory, LocatorActor, ModelError, PerceptionActor, Perceive, Propose, Rank,
 };
-use crate::agent::flexvln::precomputed::PrecomputedObservations;
+use crate::agent::flexvln::precomputed::{bucket, PrecomputedObservations};
+use crate::pipeline::config::PerceptionSource;
+use crate::pipeline::vlm::{self, VlmInputs, VlmView};
 use crate::agent::flexvln::describe::{self, MoveText, Surroundings};
 use crate::agent::flexvln::follower::{decide, summed, Choice, Decision, Follower, KeywordFollower, Proposal};
 use crate::agent::flexvln::observation::{self, Observation};
@@ -52,6 +54,8 @@ pub struct PipelineContext {
     pub models: ModelActors,
     /// Current position per (scan, viewpoint), inferred once per run.
     positions: Mutex<HashMap<(String, String), String>>,
+    /// `vlm` perceptions per (scan, viewpoint, heading bucket).
+    vlm: Mutex<HashMap<(String, String, u16), Arc<VlmView>>>,
 }
 
 /// The supervised actors the episodes call.
@@ -110,7 +114,7 @@ where
 
 impl PipelineContext {
     pub fn new(config: ExperimentConfig, prompts: PromptSet, graphs: Arc<HashMap<String, Arc<NavGraph>>>, objects: Arc<ObjectIndex>, models: ModelActors) -> PipelineContext {
-        PipelineContext { config, prompts, graphs, objects, models, positions: Mutex::new(HashMap::new()) }
+        PipelineContext { config, prompts, graphs, objects, models, positions: Mutex::new(HashMap::new()), vlm: Mutex::new(HashMap::new()) }
     }
 }
 
@@ -190,6 +194,8 @@ enum Stop {
     #[error("{0}")]
     Model(#[from] ModelError),
     #[error("{0}")]
+    Vlm(#[from] vlm::VlmError),
+    #[error("{0}")]
     Other(String),
 }
 
@@ -242,8 +248,35 @@ impl Runner<'_> {
         names
     }
 
+    /// The `vlm` perception of `ix` at `heading`'s bucket, memoised.
+    async fn vlm_view(&self, ix: NodeIx, heading: f64) -> Result<Arc<VlmView>, Stop> {
+        let key = (self.ep.scan.clone(), self.graph.id(ix).to_string(), bucket(heading));
+        if let Some(v) = self.ctx.vlm.lock().unwrap_or_else(|p| p.into_inner()).get(&key).cloned() {
+            return Ok(v);
+        }
+        let cfg = &self.ctx.config.perception;
+        let root = cfg.images.clone().unwrap_or_default();
+        let model = self.model("perception")?;
+        let inputs = VlmInputs {
+            gateway: &self.ctx.models.gateway,
+            prompts: &self.ctx.prompts,
+            model: &model,
+            images_root: &root,
+            image_size: cfg.image_size,
+            objects: &self.ctx.objects,
+            episode_id: Some(&self.ep.instr_id),
+            max_reasks: 1,
+        };
+        let view = Arc::new(vlm::perceive(&inputs, self.graph, ix, heading).await?);
+        self.ctx.vlm.lock().unwrap_or_else(|p| p.into_inner()).insert(key, view.clone());
+        Ok(view)
+    }
+
     /// Step 1.
     async fn perceive(&self, ix: NodeIx, heading: f64) -> Result<Observation, Stop> {
+        if self.ctx.config.perception.source == PerceptionSource::Vlm {
+            return Ok(self.vlm_view(ix, heading).await?.observation.clone());
+        }
         let scan = self.ep.scan.clone();
         let mut obs = ask_actor(&self.ctx.models.perception, || Perceive { scan: scan.clone(), viewpoint: ix, heading }).await?;
         let objects = self.ctx.objects.objects_at(&self.ep.scan, self.graph.id(ix));
@@ -343,10 +376,16 @@ impl Runner<'_> {
                 moves: Vec::new(),
                 stopped: false,
             };
-            // Step 3.
+            // Step 3: the view in the chosen direction, as an image when the source has one.
             if cfg.verifier.enabled {
                 let user = p.render("verifier/user", &[("direction", direction.name()), ("view", &obs.view_text(direction)), ("guidance", &guidance)])?;
-                let req = self.request("verifier", p.get("verifier/system")?.text.clone(), user, p.hash_of(&["verifier/system", "verifier/user"])?)?;
+                let mut req = self.request("verifier", p.get("verifier/system")?.text.clone(), user, p.hash_of(&["verifier/system", "verifier/user"])?)?;
+                if cfg.perception.source == PerceptionSource::Vlm {
+                    let view = self.vlm_view(cur, heading).await?;
+                    if let Some(m) = req.messages.last_mut() {
+                        m.content.push(crate::llm::Part::Image { mime: "image/jpeg".into(), data: view.images[direction as usize].clone() });
+                    }
+                }
                 let verdict = self.ask(req, cfg.verifier.max_reasks, |s| verifier::parse(s).map_err(|e| e.to_string())).await?;
                 plan_rec.feasible = Some(verdict.feasible);
                 plan_rec.verdict_reason = Some(verdict.reason.clone());

@@ -3,5 +3,7 @@
 
 pub mod config;
 pub mod episode;
+pub mod perceive;
 pub mod run;
 pub mod scripted;
+pub mod vlm;

@@ -43,6 +43,8 @@ pub enum EvalError {
     Ledger(#[from] crate::llm::ledger::LedgerError),
     #[error(transparent)]
     Llm(#[from] crate::llm::LlmError),
+    #[error(transparent)]
+    Graph(#[from] crate::env::GraphError),
     #[error("{0}")]
     Embedding(String),
     #[error("{path}: {message}")]
