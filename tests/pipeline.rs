@@ -387,3 +387,30 @@ fn the_vlm_source_renders_views_talks_twice_and_feeds_planner_verifier_and_perce
     assert!(back.text().contains("Front: a red wall"), "the describer answers the same for every heading: {}", back.text());
     assert_eq!(back.views[0].objects, Vec::<String>::new());
 }
+
+#[test]
+fn the_budget_stops_a_run_gracefully_and_every_episode_is_recorded_with_its_cost() {
+    let Some(data) = shared_data() else { return };
+    let server = MockServer::spawn(MockConfig { responder: Responder::from_fn(polite), ..Default::default() }).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), &server.base_url(), "[locator]\nranker = \"none\"\n");
+    // $1 per million input tokens: an episode costs about $0.003; stop after about two.
+    let opts = EvalOptions { config, out: dir.path().join("run"), limit: Some(6), max_usd: Some(0.005), concurrency: Some(1), ..Default::default() };
+    let s = eval(&DataRoot::at(&data), &opts).unwrap();
+    // Some episodes fit the budget, the next one hits it, and no episode starts after that.
+    let recs = records(&dir.path().join("run"));
+    assert_eq!(s.end_reasons.get("fatal"), Some(&1), "{:?}", s.end_reasons);
+    assert!(s.episodes < 6 && s.episodes == recs.len(), "{:?}", s.end_reasons);
+    let finished: Vec<&EpisodeRecord> = recs.iter().filter(|r| r.end_reason == "finished").collect();
+    let stopped: Vec<&EpisodeRecord> = recs.iter().filter(|r| r.end_reason == "fatal").collect();
+    assert!(!finished.is_empty() && !stopped.is_empty(), "{:?}", s.end_reasons);
+    assert!(stopped.iter().all(|r| r.error.as_deref().unwrap().contains("budget")), "{stopped:?}");
+    assert!(s.ledger.total.cost_usd >= 0.005 && s.ledger.total.cost_usd < 0.02, "${}", s.ledger.total.cost_usd);
+    // Per-episode cost in the records adds up to the ledger's.
+    let sum: f64 = recs.iter().map(|r| r.cost_usd).sum();
+    assert!((sum - s.ledger.total.cost_usd).abs() < 1e-12);
+    assert!(finished.iter().all(|r| r.llm_calls > 0 && r.tokens > 0 && r.cost_usd > 0.0));
+    let m: Value = serde_json::from_slice(&std::fs::read(dir.path().join("run/metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["episodes"].as_u64(), Some(recs.len() as u64));
+    assert!(m["perception_objects"].as_str().unwrap().contains("oracle"));
+}

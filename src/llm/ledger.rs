@@ -240,6 +240,11 @@ impl Ledger {
         self.summary.lock().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
+    /// Totals of one episode so far.
+    pub fn episode_totals(&self, episode_id: &str) -> Option<Totals> {
+        self.summary.lock().unwrap_or_else(|p| p.into_inner()).by_episode.get(episode_id).cloned()
+    }
+
     pub fn total_cost(&self) -> f64 {
         self.summary.lock().unwrap_or_else(|p| p.into_inner()).total.cost_usd
     }

@@ -155,6 +155,13 @@ pub struct EpisodeRecord {
     pub error: Option<String>,
     pub target_phrase: Option<String>,
     pub pred_obj_id: Option<String>,
+    /// This episode's LLM calls, paid tokens and cost (from the ledger).
+    #[serde(default)]
+    pub llm_calls: u64,
+    #[serde(default)]
+    pub tokens: u64,
+    #[serde(default)]
+    pub cost_usd: f64,
 }
 
 impl EpisodeRecord {
@@ -172,6 +179,9 @@ impl EpisodeRecord {
             error: None,
             target_phrase: None,
             pred_obj_id: None,
+            llm_calls: 0,
+            tokens: 0,
+            cost_usd: 0.0,
         }
     }
 

@@ -227,25 +227,41 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
             spawn_chaos(models.clone(), *plan);
         }
         let ctx = Arc::new(PipelineContext::new(config.clone(), prompts.clone(), graphs, objects.clone(), models.clone()));
+        // After a fatal error (budget, quota, key, model) no new episode starts; those in
+        // flight finish and are recorded.
+        let halted = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let mut stream = futures::stream::iter(episodes.clone())
             .map(|ep| {
                 let ctx = ctx.clone();
+                let halted = halted.clone();
                 async move {
+                    if halted.load(std::sync::atomic::Ordering::SeqCst) {
+                        return None;
+                    }
                     let fallback = ep.instr_id.clone();
-                    EpisodeActor::run(ctx, ep).await.map_err(|_| fallback)
+                    Some(EpisodeActor::run(ctx, ep).await.map_err(|_| fallback))
                 }
             })
             .buffer_unordered(concurrency);
         let mut out = Vec::with_capacity(total);
         let (mut successes, mut scored) = (0usize, 0usize);
         while let Some(r) = stream.next().await {
-            let rec = match r {
+            let Some(r) = r else { continue };
+            let mut rec = match r {
                 Ok(rec) => rec,
                 Err(id) => {
                     tracing::error!(episode = %id, "episode actor ended without a record");
                     continue;
                 }
             };
+            if rec.end_reason == "fatal" && !halted.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                tracing::error!("stopping the run: {}", rec.error.as_deref().unwrap_or("fatal error"));
+            }
+            if let Some(t) = ledger.episode_totals(&rec.instr_id) {
+                rec.llm_calls = t.calls;
+                rec.tokens = t.total_tokens();
+                rec.cost_usd = t.cost_usd;
+            }
             if let Ok(line) = serde_json::to_string(&rec) {
                 if writeln!(episodes_file, "{line}").and_then(|_| episodes_file.sync_data()).is_err() {
                     tracing::error!(path = %episodes_path.display(), "cannot append to episodes.jsonl");
@@ -288,8 +304,12 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     }
     let sub = submission::to_json(kind, &entries);
     write_atomic(&opts.out.join("submission.json"), serde_json::to_vec(&sub).unwrap_or_default().as_slice())?;
-    let report = score_entries(&scoring, &entries, ScoreOptions { expand: false, allow_missing: total < scoring.episodes.len() }, "submission.json")?;
-    let metrics = report.to_json();
+    let report = score_entries(&scoring, &entries, ScoreOptions { expand: false, allow_missing: entries.len() < scoring.episodes.len() }, "submission.json")?;
+    let mut metrics = report.to_json();
+    // Results made with ground-truth annotations must say so.
+    if config.perception.source != crate::pipeline::config::PerceptionSource::Precomputed {
+        metrics["perception_objects"] = "REVERIE ground-truth object annotations (an oracle detector, stronger than the paper's Faster R-CNN)".into();
+    }
     write_atomic(&opts.out.join("metrics.json"), serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice())?;
     let mut end_reasons = std::collections::BTreeMap::new();
     for r in &records {
