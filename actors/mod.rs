@@ -6,7 +6,7 @@
 //!
 //! - [`gateway`]: [`gateway::LlmGatewayActor`], the LLM gateway and rate limiter.
 //! - [`episode`]: [`episode::EpisodeActor`], one per episode.
-//! - [`models`]: the perception, follower, ensemble and locator actors.
+//! - [`models`]: the perception, planner, verifier, follower, ensemble and locator actors.
 //!
 //! Rules every actor here follows (actix 0.13): a panic never reaches actix (handlers catch
 //! it and stop the actor, so its `Supervisor` restarts it), `restarting()` resets the reused

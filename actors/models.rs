@@ -8,6 +8,8 @@
 //!   crashed is asked again once it has been restarted.
 //! - [`LocatorActor`], on its own arbiter (ort inference blocks): ranks object names by
 //!   embedding similarity.
+//! - [`PlannerActor`] and [`VerifierActor`]: Steps 2 and 3, each with its strict parser and
+//!   re-ask policy, reaching the model through the gateway actor.
 //!
 //! As with the gateway (see `actors/gateway.rs`): handlers run inside `catch_unwind`, a
 //! panic becomes `ctx.stop()` and the supervisor restarts the actor, whose `restarting()`
@@ -32,6 +34,9 @@ pub enum ModelError {
     Crashed(&'static str),
     #[error("{0}")]
     Failed(String),
+    /// An LLM step's own failure (unparseable after re-asks, or a gateway error).
+    #[error(transparent)]
+    Llm(crate::llm::reask::AskError),
 }
 
 /// Run `f`; on a panic, stop the actor (the supervisor restarts it) and report a crash.
@@ -318,3 +323,109 @@ impl Handler<Rank> for LocatorActor {
 }
 
 supervised_basics!(LocatorActor, "locator");
+
+// ---------------------------------------------------------------------------------------
+
+/// The LLM planner (Step 2) and the MLLM verifier (Step 3): each owns its parser and re-ask
+/// policy, and reaches its model through the gateway actor.
+pub struct PlannerActor {
+    gateway: Addr<crate::actors::gateway::LlmGatewayActor>,
+    restarts: u32,
+}
+
+pub struct VerifierActor {
+    gateway: Addr<crate::actors::gateway::LlmGatewayActor>,
+    restarts: u32,
+}
+
+impl PlannerActor {
+    pub fn start_supervised(gateway: Addr<crate::actors::gateway::LlmGatewayActor>) -> Addr<PlannerActor> {
+        Supervisor::start(move |_| PlannerActor { gateway, restarts: 0 })
+    }
+}
+
+impl VerifierActor {
+    pub fn start_supervised(gateway: Addr<crate::actors::gateway::LlmGatewayActor>) -> Addr<VerifierActor> {
+        Supervisor::start(move |_| VerifierActor { gateway, restarts: 0 })
+    }
+}
+
+macro_rules! llm_actor {
+    ($actor:ty, $name:literal) => {
+        impl Actor for $actor {
+            type Context = Context<Self>;
+            fn started(&mut self, ctx: &mut Self::Context) {
+                ctx.set_mailbox_capacity(4096);
+            }
+        }
+        impl Supervised for $actor {
+            fn restarting(&mut self, _: &mut Self::Context) {
+                self.restarts += 1;
+            }
+        }
+        supervised_basics!($actor, $name);
+    };
+}
+
+llm_actor!(PlannerActor, "planner");
+llm_actor!(VerifierActor, "verifier");
+
+/// Step 2: ask the planner (`request` is the rendered conversation).
+#[derive(Message)]
+#[rtype(result = "Result<crate::agent::flexvln::planner::PlannerOutput, ModelError>")]
+pub struct Plan {
+    pub request: crate::llm::ChatRequest,
+    /// False for the "w/o action space" ablation.
+    pub check_actions: bool,
+    pub max_reasks: u32,
+}
+
+/// Step 3: ask the verifier.
+#[derive(Message)]
+#[rtype(result = "Result<crate::agent::flexvln::verifier::Verdict, ModelError>")]
+pub struct Verify {
+    pub request: crate::llm::ChatRequest,
+    pub max_reasks: u32,
+}
+
+async fn ask_llm<T>(
+    gateway: Addr<crate::actors::gateway::LlmGatewayActor>,
+    request: crate::llm::ChatRequest,
+    max_reasks: u32,
+    parse: impl Fn(&str) -> Result<T, String>,
+) -> Result<Result<T, crate::llm::reask::AskError>, ModelError> {
+    let send = move |q| {
+        let gw = gateway.clone();
+        async move { crate::pipeline::episode::chat(&gw, q).await }
+    };
+    Ok(crate::llm::reask::ask_parsed(send, request, max_reasks, parse).await.map(|(v, _)| v))
+}
+
+/// The planner's and verifier's replies keep their `AskError` (fatal errors must stop the
+/// run), so these handlers answer with it inside `Failed` only for non-LLM failures.
+impl Handler<Plan> for PlannerActor {
+    type Result = ResponseFuture<Result<crate::agent::flexvln::planner::PlannerOutput, ModelError>>;
+    fn handle(&mut self, m: Plan, _: &mut Self::Context) -> Self::Result {
+        let gw = self.gateway.clone();
+        Box::pin(async move {
+            let check = m.check_actions;
+            match ask_llm(gw, m.request, m.max_reasks, |s| crate::agent::flexvln::planner::parse(s, check).map_err(|e| e.to_string())).await? {
+                Ok(v) => Ok(v),
+                Err(e) => Err(ModelError::Llm(e)),
+            }
+        })
+    }
+}
+
+impl Handler<Verify> for VerifierActor {
+    type Result = ResponseFuture<Result<crate::agent::flexvln::verifier::Verdict, ModelError>>;
+    fn handle(&mut self, m: Verify, _: &mut Self::Context) -> Self::Result {
+        let gw = self.gateway.clone();
+        Box::pin(async move {
+            match ask_llm(gw, m.request, m.max_reasks, |s| crate::agent::flexvln::verifier::parse(s).map_err(|e| e.to_string())).await? {
+                Ok(v) => Ok(v),
+                Err(e) => Err(ModelError::Llm(e)),
+            }
+        })
+    }
+}

@@ -303,8 +303,9 @@ fn a_run_survives_every_model_actor_crashing_mid_run() {
     assert_eq!(ids.len(), 8);
     assert_eq!(s.end_reasons.get("finished"), Some(&8), "{:?} {:?}", s.end_reasons, recs.iter().filter_map(|r| r.error.clone()).collect::<Vec<_>>());
     assert!(dir.path().join("run/metrics.json").is_file());
-    // Every kind crashed at least once (3 followers + perception + ensemble + locator + gateway).
-    assert!(s.model_restarts >= 7, "only {} restarts", s.model_restarts);
+    // Every kind crashed at least once (3 followers, perception, ensemble, planner, verifier,
+    // locator, gateway).
+    assert!(s.model_restarts >= 9, "only {} restarts", s.model_restarts);
 }
 
 /// A toy data root (the toy scan, one REVERIE episode, objects) and solid-colour skyboxes.

@@ -14,7 +14,8 @@ use std::sync::{Arc, Mutex};
 
 use crate::actors::gateway::{Chat, LlmGatewayActor};
 use crate::actors::models::{
-    EmbedderFactory, EnsembleActor, Follow, FollowerActor, FollowerFactory, LocatorActor, ModelError, PerceptionActor, Perceive, Propose, Rank,
+    EmbedderFactory, EnsembleActor, Follow, FollowerActor, FollowerFactory, LocatorActor, ModelError, PerceptionActor, Perceive, Plan, PlannerActor,
+    Propose, Rank, VerifierActor, Verify,
 };
 use crate::agent::flexvln::precomputed::{bucket, PrecomputedObservations};
 use crate::pipeline::config::PerceptionSource;
@@ -22,8 +23,8 @@ use crate::pipeline::vlm::{self, VlmInputs, VlmView};
 use crate::agent::flexvln::describe::{self, MoveText, Surroundings};
 use crate::agent::flexvln::follower::{decide, summed, Choice, Decision, Follower, KeywordFollower, Proposal};
 use crate::agent::flexvln::observation::{self, Observation};
-use crate::agent::flexvln::planner::{self, PlannerOutput};
-use crate::agent::flexvln::{arbiter, locator, verifier};
+use crate::agent::flexvln::planner::PlannerOutput;
+use crate::agent::flexvln::{arbiter, locator};
 use crate::agent::baseline::episode_rng;
 use crate::benchmark::objects::ObjectIndex;
 use crate::benchmark::submission::{Entry, Step};
@@ -66,6 +67,8 @@ pub struct ModelActors {
     pub followers: Vec<Addr<FollowerActor>>,
     pub ensemble: Addr<EnsembleActor>,
     pub locator: Option<Addr<LocatorActor>>,
+    pub planner: Addr<PlannerActor>,
+    pub verifier: Addr<VerifierActor>,
 }
 
 impl ModelActors {
@@ -88,7 +91,9 @@ impl ModelActors {
             .collect();
         let ensemble = EnsembleActor::start_supervised(followers.clone());
         let locator = embedder.map(LocatorActor::start_supervised);
-        ModelActors { gateway, perception, followers, ensemble, locator }
+        let planner = PlannerActor::start_supervised(gateway.clone());
+        let verifier = VerifierActor::start_supervised(gateway.clone());
+        ModelActors { gateway, perception, followers, ensemble, locator, planner, verifier }
     }
 }
 
@@ -103,7 +108,7 @@ where
     for attempt in 0..5u64 {
         match addr.send(make()).await {
             Ok(Ok(v)) => return Ok(v),
-            Ok(Err(e @ ModelError::Failed(_))) => return Err(e),
+            Ok(Err(e @ (ModelError::Failed(_) | ModelError::Llm(_)))) => return Err(e),
             Ok(Err(e)) => last = e,
             Err(_) => {}
         }
@@ -368,8 +373,8 @@ impl Runner<'_> {
             let mut req = self.request("planner", system.clone(), user, planner_hash.clone())?;
             req.sample_index = rec.planner_calls;
             rec.planner_calls += 1;
-            let check = cfg.planner.action_space;
-            let plan = self.ask(req, cfg.planner.max_reasks, |s| planner::parse(s, check).map_err(|e| e.to_string())).await?;
+            let (check, reasks) = (cfg.planner.action_space, cfg.planner.max_reasks);
+            let plan = ask_actor(&self.ctx.models.planner, || Plan { request: req.clone(), check_actions: check, max_reasks: reasks }).await?;
             let (thought, direction, guidance) = match plan {
                 PlannerOutput::Finished { .. } => {
                     rec.end_reason = "finished".into();
@@ -396,7 +401,8 @@ impl Runner<'_> {
                         m.content.push(crate::llm::Part::Image { mime: "image/jpeg".into(), data: view.images[direction as usize].clone() });
                     }
                 }
-                let verdict = self.ask(req, cfg.verifier.max_reasks, |s| verifier::parse(s).map_err(|e| e.to_string())).await?;
+                let reasks = cfg.verifier.max_reasks;
+                let verdict = ask_actor(&self.ctx.models.verifier, || Verify { request: req.clone(), max_reasks: reasks }).await?;
                 plan_rec.feasible = Some(verdict.feasible);
                 plan_rec.verdict_reason = Some(verdict.reason.clone());
                 if !verdict.feasible {
@@ -523,7 +529,7 @@ pub async fn run_episode(ctx: Arc<PipelineContext>, ep: Episode) -> EpisodeRecor
         Err(e) => Err(e),
     };
     if let Err(e) = outcome {
-        let fatal = matches!(&e, Stop::Llm(l) | Stop::Ask(AskError::Llm(l)) if l.is_fatal());
+        let fatal = matches!(&e, Stop::Llm(l) | Stop::Ask(AskError::Llm(l)) | Stop::Model(ModelError::Llm(AskError::Llm(l))) if l.is_fatal());
         rec.end_reason = if fatal { "fatal" } else { "error" }.into();
         rec.error = Some(e.to_string());
         // The walk so far is still a trajectory; a locator failure keeps the navigation.

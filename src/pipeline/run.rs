@@ -90,6 +90,8 @@ fn spawn_chaos(models: ModelActors, plan: ChaosPlan) {
                 f.do_send(InjectPanic);
             }
             models.ensemble.do_send(InjectPanic);
+            models.planner.do_send(InjectPanic);
+            models.verifier.do_send(InjectPanic);
             if let Some(l) = &models.locator {
                 l.do_send(InjectPanic);
             }
@@ -114,7 +116,10 @@ pub struct EvalSummary {
 /// Total restarts of the model actors and the gateway.
 async fn restarts(m: &ModelActors) -> u32 {
     use crate::actors::models::Restarts;
-    let mut n = m.perception.send(Restarts).await.unwrap_or(0) + m.ensemble.send(Restarts).await.unwrap_or(0);
+    let mut n = m.perception.send(Restarts).await.unwrap_or(0)
+        + m.ensemble.send(Restarts).await.unwrap_or(0)
+        + m.planner.send(Restarts).await.unwrap_or(0)
+        + m.verifier.send(Restarts).await.unwrap_or(0);
     for f in &m.followers {
         n += f.send(Restarts).await.unwrap_or(0);
     }
