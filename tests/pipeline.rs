@@ -191,6 +191,8 @@ fn budgets_end_episodes_with_their_reason() {
     assert!(!s.ledger.by_role.contains_key("verifier"));
     // Disagreeing followers were arbitrated by the LLM, and every arbitration is recorded.
     let arbitrations: u32 = records(&dir.path().join("run")).iter().map(|r| r.arbitrations).sum();
+    assert!(arbitrations > 0, "the keyword followers disagree somewhere along these walks");
+    assert!(records(&dir.path().join("run")).iter().flat_map(|r| r.plans.iter().flat_map(|p| p.moves.iter())).any(|m| m.decided_by == "arbiter"));
     assert_eq!(s.ledger.by_role.get("arbiter").map(|t| t.calls as u32).unwrap_or(0), arbitrations);
 }
 
