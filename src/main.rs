@@ -68,8 +68,11 @@ struct PerceiveArgs {
 #[derive(Args)]
 struct EvalArgs {
     /// The experiment file (configs/*.toml)
-    #[arg(long, value_name = "FILE")]
-    config: PathBuf,
+    #[arg(long, value_name = "FILE", required_unless_present = "resume")]
+    config: Option<PathBuf>,
+    /// Continue the run in this directory (finished episodes are kept; the manifest must match)
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "out", "limit", "episodes"])]
+    resume: Option<PathBuf>,
     /// Run only the first N episodes of the split
     #[arg(long)]
     limit: Option<usize>,
@@ -493,21 +496,22 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
 }
 
 fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
-    let out = args.out.clone().unwrap_or_else(|| {
-        let name = args.config.file_stem().and_then(|s| s.to_str()).unwrap_or("run");
-        let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-        PathBuf::from("runs").join(format!("{name}-{t}"))
-    });
-    let opts = flexvln::pipeline::run::EvalOptions {
-        config: args.config.clone(),
-        out: out.clone(),
-        limit: args.limit,
-        episodes: args.episodes.clone(),
-        concurrency: args.concurrency,
-        max_usd: args.max_usd,
-        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
-        chaos: None,
+    let progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut opts = match (&args.resume, &args.config) {
+        (Some(dir), _) => flexvln::pipeline::run::EvalOptions::resuming(dir)?,
+        (None, Some(config)) => {
+            let out = args.out.clone().unwrap_or_else(|| {
+                let name = config.file_stem().and_then(|s| s.to_str()).unwrap_or("run");
+                let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+                PathBuf::from("runs").join(format!("{name}-{t}"))
+            });
+            flexvln::pipeline::run::EvalOptions { config: config.clone(), out, limit: args.limit, episodes: args.episodes.clone(), ..Default::default() }
+        }
+        (None, None) => anyhow::bail!("give --config FILE or --resume RUN_DIR"),
     };
+    opts.concurrency = args.concurrency;
+    opts.max_usd = args.max_usd;
+    opts.progress = progress;
     let s = flexvln::pipeline::run::eval(root, &opts)?;
     if args.json {
         println!("{}", s.metrics);

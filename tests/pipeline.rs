@@ -417,3 +417,71 @@ fn the_budget_stops_a_run_gracefully_and_every_episode_is_recorded_with_its_cost
     assert_eq!(m["episodes"].as_u64(), Some(recs.len() as u64));
     assert!(m["perception_objects"].as_str().unwrap().contains("oracle"));
 }
+
+#[test]
+fn a_run_killed_with_sigkill_resumes_with_every_episode_once_and_the_same_metrics() {
+    let Some(data) = shared_data() else { return };
+    let server = MockServer::spawn(MockConfig { responder: Responder::from_fn(polite), latency: flexvln::llm::mock::Latency::Fixed(std::time::Duration::from_millis(15)), ..Default::default() }).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let extra = "[locator]\nranker = \"none\"\n";
+    let config = write_config(dir.path(), &server.base_url(), extra);
+    // Each run gets its own response cache.
+    let with_cache = |name: &str| {
+        let p = dir.path().join(format!("{name}.toml"));
+        let t = std::fs::read_to_string(&config).unwrap().replace("mode = \"off\"", &format!("mode = \"read-write\"\ndir = \"{}\"", dir.path().join(format!("cache-{name}")).display()));
+        std::fs::write(&p, t).unwrap();
+        p
+    };
+    let run = |args: &[&str]| std::process::Command::new(env!("CARGO_BIN_EXE_flexvln")).args(["--data-dir", data.to_str().unwrap()]).args(args).env("RUST_LOG", "warn").output().unwrap();
+    // The uninterrupted reference run.
+    let (ca, cb) = (with_cache("a"), with_cache("b"));
+    let (ra, rb) = (dir.path().join("run-a"), dir.path().join("run-b"));
+    let o = run(&["eval", "--config", ca.to_str().unwrap(), "--out", ra.to_str().unwrap(), "--limit", "16", "--concurrency", "3"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let reference_calls = server.request_count();
+    server.reset_stats();
+    // The same run, killed with SIGKILL twice, then resumed until done.
+    for kill in 0..2 {
+        let mut args = vec!["eval".to_string(), "--concurrency".into(), "3".into()];
+        if kill == 0 {
+            args.extend(["--config".into(), cb.display().to_string(), "--out".into(), rb.display().to_string(), "--limit".into(), "16".into()]);
+        } else {
+            args.extend(["--resume".into(), rb.display().to_string()]);
+        }
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_flexvln")).arg("--data-dir").arg(&data).args(&args).env("RUST_LOG", "error").spawn().unwrap();
+        let lines = |p: &Path| std::fs::read_to_string(p.join("episodes.jsonl")).map(|t| t.lines().count()).unwrap_or(0);
+        let target = lines(&rb) + 3;
+        let t = std::time::Instant::now();
+        while lines(&rb) < target && t.elapsed() < std::time::Duration::from_secs(20) {
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+    }
+    let before = std::fs::read_to_string(rb.join("episodes.jsonl")).unwrap().lines().count();
+    assert!((3..16).contains(&before), "the kills interrupted the run: {before} of 16 done");
+    // A torn line, as a crash mid-write leaves, is dropped on resume.
+    let mut f = std::fs::OpenOptions::new().append(true).open(rb.join("episodes.jsonl")).unwrap();
+    std::io::Write::write_all(&mut f, b"{\"instr_id\": \"4634_2").unwrap();
+    let o = run(&["eval", "--resume", rb.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let recs = records(&rb);
+    let ids: Vec<&str> = recs.iter().map(|r| r.instr_id.as_str()).collect();
+    let unique: std::collections::BTreeSet<&str> = ids.iter().copied().collect();
+    assert_eq!((ids.len(), unique.len()), (16, 16), "every episode exactly once");
+    let metrics = |p: &Path| -> Value { serde_json::from_slice(&std::fs::read(p.join("metrics.json")).unwrap()).unwrap() };
+    assert_eq!(metrics(&ra), metrics(&rb), "the same metrics as the uninterrupted run");
+    // The cache answered what had been asked before a kill: at most the calls in flight at
+    // each kill (3 episodes) are paid twice.
+    let resumed_calls = server.request_count();
+    assert!(resumed_calls <= reference_calls + 2 * 3 * 2, "{resumed_calls} vs {reference_calls}");
+    // A changed experiment cannot resume.
+    let text = std::fs::read_to_string(&cb).unwrap().replace("concurrency = 4", "concurrency = 5");
+    std::fs::write(&cb, text).unwrap();
+    let o = run(&["eval", "--resume", rb.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("resume refused") && stderr(&o).contains("config_sha256"), "{}", stderr(&o));
+    // And a finished run directory is not overwritten by accident.
+    let o = run(&["eval", "--config", ca.to_str().unwrap(), "--out", ra.to_str().unwrap(), "--limit", "2"]);
+    assert!(!o.status.success() && stderr(&o).contains("--resume"), "{}", stderr(&o));
+}

@@ -222,6 +222,15 @@ impl Ledger {
         self.summary.lock().unwrap_or_else(|p| p.into_inner()).add(&r);
     }
 
+    /// Count records written by an earlier process (a resumed run) in the totals, without
+    /// writing them again.
+    pub fn absorb(&self, records: &[CallRecord]) {
+        let mut s = self.summary.lock().unwrap_or_else(|p| p.into_inner());
+        for r in records {
+            s.add(r);
+        }
+    }
+
     /// Block until every record so far is written and fsynced; the first write error, if any.
     pub fn flush(&self) -> Result<(), LedgerError> {
         if let Some(tx) = &self.tx {

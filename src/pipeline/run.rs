@@ -66,6 +66,9 @@ pub struct EvalOptions {
     pub concurrency: Option<usize>,
     pub max_usd: Option<f64>,
     pub progress: bool,
+    /// Continue the run in `out` (its manifest must match): finished episodes are kept,
+    /// the others (and those a fatal error stopped) run.
+    pub resume: bool,
     /// Crash test: inject panics into every model actor during the run.
     #[doc(hidden)]
     pub chaos: Option<ChaosPlan>,
@@ -98,6 +101,63 @@ fn spawn_chaos(models: ModelActors, plan: ChaosPlan) {
             models.gateway.do_send(crate::actors::gateway::InjectPanic);
         }
     });
+}
+
+impl EvalOptions {
+    /// Options to resume the run in `dir`: the experiment file is the one its manifest names.
+    pub fn resuming(dir: &Path) -> Result<EvalOptions, EvalError> {
+        let m = read_manifest(dir)?;
+        let config = m["config_file"].as_str().map(PathBuf::from).ok_or_else(|| EvalError::Selection(format!("{}: manifest.json has no config_file", dir.display())))?;
+        // The run's own episode selection (it may have been --limit or --episodes).
+        let episodes = m["episodes"].as_array().map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_string)).collect());
+        Ok(EvalOptions { config, out: dir.to_path_buf(), resume: true, episodes, ..Default::default() })
+    }
+}
+
+fn read_manifest(dir: &Path) -> Result<serde_json::Value, EvalError> {
+    let p = dir.join("manifest.json");
+    let bytes = std::fs::read(&p).map_err(|e| io(&p, format!("{e} (is this a run directory?)")))?;
+    serde_json::from_slice(&bytes).map_err(|e| io(&p, e))
+}
+
+/// Read `episodes.jsonl`; a torn last line (a crash mid-write) is dropped with a warning and
+/// cut from the file. A bad line elsewhere is an error.
+pub fn read_episode_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io(path, e)),
+    };
+    let mut out = Vec::new();
+    let mut good_len = 0;
+    let mut offset = 0;
+    let lines: Vec<&str> = text.split_inclusive('\n').collect();
+    for (i, line) in lines.iter().enumerate() {
+        offset += line.len();
+        if line.trim().is_empty() {
+            good_len = offset;
+            continue;
+        }
+        match serde_json::from_str::<EpisodeRecord>(line.trim_end()) {
+            Ok(r) => {
+                out.push(r);
+                good_len = offset;
+            }
+            Err(_) if i + 1 == lines.len() => {
+                tracing::warn!(path = %path.display(), "dropping a torn last line of episodes.jsonl");
+            }
+            Err(e) => return Err(io(path, format!("line {}: not an episode record: {e}", i + 1))),
+        }
+    }
+    if good_len < text.len() {
+        let f = std::fs::OpenOptions::new().write(true).open(path).map_err(|e| io(path, e))?;
+        f.set_len(good_len as u64).map_err(|e| io(path, e))?;
+    } else if !text.is_empty() && !text.ends_with('\n') {
+        // A complete last record without its newline: end the line before appending more.
+        let mut f = std::fs::OpenOptions::new().append(true).open(path).map_err(|e| io(path, e))?;
+        f.write_all(b"\n").map_err(|e| io(path, e))?;
+    }
+    Ok(out)
 }
 
 /// What a finished run reports.
@@ -161,7 +221,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         if let Some(bad) = ids.iter().find(|i| !known.contains(i.as_str())) {
             return Err(EvalError::Selection(format!("--episodes: `{bad}` is not an episode of {kind} {}", config.run.split)));
         }
-        episodes.retain(|e| ids.contains(&e.instr_id));
+        let wanted: std::collections::HashSet<&str> = ids.iter().map(String::as_str).collect();
+        episodes.retain(|e| wanted.contains(e.instr_id.as_str()));
     }
     if let Some(n) = opts.limit {
         episodes.truncate(n);
@@ -184,7 +245,7 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         _ => None,
     };
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
-    let manifest = json!({
+    let mut manifest = json!({
         "config_file": opts.config.display().to_string(),
         "config_sha256": hex::encode(Sha256::digest(&config_text)),
         "config": config,
@@ -197,12 +258,47 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         "started_unix_s": std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
         "perception_note": "annotations perception uses REVERIE's ground-truth object annotations (an oracle detector)",
     });
+    let episodes_path = opts.out.join("episodes.jsonl");
+    let mut previous: Vec<EpisodeRecord> = Vec::new();
+    if opts.resume {
+        let old = read_manifest(&opts.out)?;
+        let differences: Vec<&str> = ["config_sha256", "prompts", "models", "dataset", "split", "episodes"]
+            .into_iter()
+            .filter(|k| old[*k] != manifest[*k])
+            .collect();
+        if !differences.is_empty() {
+            return Err(EvalError::Selection(format!(
+                "{}: resume refused: {} differ from the run's manifest (start a new run, or restore them)",
+                opts.out.display(),
+                differences.join(", ")
+            )));
+        }
+        manifest["started_unix_s"] = old["started_unix_s"].clone();
+        let mut resumed = old["resumed_unix_s"].as_array().cloned().unwrap_or_default();
+        resumed.push(json!(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)));
+        manifest["resumed_unix_s"] = json!(resumed);
+        // Episodes a fatal error stopped were not evaluated: they run again.
+        let all = read_episode_records(&episodes_path)?;
+        let kept: Vec<EpisodeRecord> = all.iter().filter(|r| r.end_reason != "fatal").cloned().collect();
+        if kept.len() != all.len() {
+            let text: String = kept.iter().filter_map(|r| serde_json::to_string(r).ok()).map(|l| l + "\n").collect();
+            write_atomic(&episodes_path, text.as_bytes())?;
+        }
+        let done: std::collections::HashSet<&str> = kept.iter().map(|r| r.instr_id.as_str()).collect();
+        episodes.retain(|e| !done.contains(e.instr_id.as_str()));
+        tracing::info!(kept = kept.len(), to_run = episodes.len(), "resuming {}", opts.out.display());
+        previous = kept;
+    } else if episodes_path.exists() {
+        return Err(EvalError::Selection(format!("{} already holds a run: use --resume {} to continue it, or another --out", opts.out.display(), opts.out.display())));
+    }
     write_atomic(&opts.out.join("manifest.json"), serde_json::to_vec_pretty(&manifest).unwrap_or_default().as_slice())?;
 
-    let ledger = Arc::new(Ledger::open(opts.out.file_name().and_then(|n| n.to_str()).unwrap_or("run"), Some(&opts.out.join("ledger.jsonl")))?);
+    let ledger_path = opts.out.join("ledger.jsonl");
+    let earlier_calls = if opts.resume && ledger_path.exists() { Ledger::read(&ledger_path)? } else { Vec::new() };
+    let ledger = Arc::new(Ledger::open(opts.out.file_name().and_then(|n| n.to_str()).unwrap_or("run"), Some(&ledger_path))?);
+    ledger.absorb(&earlier_calls);
     let cache = Arc::new(ResponseCache::new(config.llm.cache.mode, config.llm.cache.dir.clone()));
-    let episodes_path = opts.out.join("episodes.jsonl");
-    let mut episodes_file = std::fs::OpenOptions::new().create(true).write(true).truncate(true).open(&episodes_path).map_err(|e| io(&episodes_path, e))?;
+    let mut episodes_file = std::fs::OpenOptions::new().create(true).append(true).open(&episodes_path).map_err(|e| io(&episodes_path, e))?;
     let concurrency = opts.concurrency.unwrap_or(config.run.concurrency).max(1);
     let total = episodes.len();
     let bar = if opts.progress { indicatif::ProgressBar::new(total as u64) } else { indicatif::ProgressBar::hidden() };
@@ -297,7 +393,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     ledger.flush()?;
     // Submission in split order, metrics by the scorer.
     let order: HashMap<&str, usize> = scoring.episodes.iter().enumerate().map(|(i, e)| (e.instr_id.as_str(), i)).collect();
-    let mut sorted = records.clone();
+    let mut sorted = previous;
+    sorted.extend(records.iter().cloned());
     sorted.sort_by_key(|r| order.get(r.instr_id.as_str()).copied().unwrap_or(usize::MAX));
     let mut entries: Vec<_> = sorted.iter().map(EpisodeRecord::entry).collect();
     // REVERIE scores grounding only when every entry names an object: an episode that ended
@@ -317,8 +414,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     }
     write_atomic(&opts.out.join("metrics.json"), serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice())?;
     let mut end_reasons = std::collections::BTreeMap::new();
-    for r in &records {
+    for r in &sorted {
         *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
     }
-    Ok(EvalSummary { out: opts.out.clone(), episodes: records.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts })
+    Ok(EvalSummary { out: opts.out.clone(), episodes: sorted.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts })
 }
