@@ -463,6 +463,8 @@ fn a_run_killed_with_sigkill_resumes_with_every_episode_once_and_the_same_metric
     // A torn line, as a crash mid-write leaves, is dropped on resume.
     let mut f = std::fs::OpenOptions::new().append(true).open(rb.join("episodes.jsonl")).unwrap();
     std::io::Write::write_all(&mut f, b"{\"instr_id\": \"4634_2").unwrap();
+    let mut f = std::fs::OpenOptions::new().append(true).open(rb.join("ledger.jsonl")).unwrap();
+    std::io::Write::write_all(&mut f, b"{\"run_id\": \"run-b\", \"role").unwrap();
     let o = run(&["eval", "--resume", rb.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
     let recs = records(&rb);
@@ -471,6 +473,9 @@ fn a_run_killed_with_sigkill_resumes_with_every_episode_once_and_the_same_metric
     assert_eq!((ids.len(), unique.len()), (16, 16), "every episode exactly once");
     let metrics = |p: &Path| -> Value { serde_json::from_slice(&std::fs::read(p.join("metrics.json")).unwrap()).unwrap() };
     assert_eq!(metrics(&ra), metrics(&rb), "the same metrics as the uninterrupted run");
+    // The ledger reads back whole: the torn line is gone, nothing else is.
+    let ledger = flexvln::llm::Ledger::read(&rb.join("ledger.jsonl")).unwrap();
+    assert!(ledger.iter().all(|c| !c.role.is_empty()));
     // The cache answered what had been asked before a kill: at most the calls in flight at
     // each kill (3 episodes) are paid twice.
     let resumed_calls = server.request_count();

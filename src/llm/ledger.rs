@@ -258,6 +258,30 @@ impl Ledger {
         self.summary.lock().unwrap_or_else(|p| p.into_inner()).total.cost_usd
     }
 
+    /// Cut a torn last line (a crash mid-write) from a ledger file before appending to it,
+    /// and end a complete last line that lacks its newline. Returns whether it changed.
+    pub fn repair(path: &Path) -> Result<bool, LedgerError> {
+        let io = |e: std::io::Error| LedgerError::Io { path: path.to_path_buf(), message: e.to_string() };
+        let text = match std::fs::read_to_string(path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+            Err(e) => return Err(io(e)),
+        };
+        if text.is_empty() || text.ends_with('\n') {
+            return Ok(false);
+        }
+        let last_start = text.rfind('\n').map(|i| i + 1).unwrap_or(0);
+        if serde_json::from_str::<CallRecord>(&text[last_start..]).is_ok() {
+            let mut f = std::fs::OpenOptions::new().append(true).open(path).map_err(io)?;
+            f.write_all(b"\n").map_err(io)?;
+        } else {
+            tracing::warn!(path = %path.display(), "dropping a torn last ledger line");
+            let f = std::fs::OpenOptions::new().write(true).open(path).map_err(io)?;
+            f.set_len(last_start as u64).map_err(io)?;
+        }
+        Ok(true)
+    }
+
     /// Read a ledger file. A torn last line (a crash mid-write) is dropped with a warning;
     /// a bad line elsewhere is an error.
     pub fn read(path: &Path) -> Result<Vec<CallRecord>, LedgerError> {

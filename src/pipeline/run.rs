@@ -294,7 +294,12 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     write_atomic(&opts.out.join("manifest.json"), serde_json::to_vec_pretty(&manifest).unwrap_or_default().as_slice())?;
 
     let ledger_path = opts.out.join("ledger.jsonl");
-    let earlier_calls = if opts.resume && ledger_path.exists() { Ledger::read(&ledger_path)? } else { Vec::new() };
+    let earlier_calls = if opts.resume && ledger_path.exists() {
+        Ledger::repair(&ledger_path)?;
+        Ledger::read(&ledger_path)?
+    } else {
+        Vec::new()
+    };
     let ledger = Arc::new(Ledger::open(opts.out.file_name().and_then(|n| n.to_str()).unwrap_or("run"), Some(&ledger_path))?);
     ledger.absorb(&earlier_calls);
     let cache = Arc::new(ResponseCache::new(config.llm.cache.mode, config.llm.cache.dir.clone()));
