@@ -310,7 +310,7 @@ impl Runner<'_> {
                         p.render("perception/position_user", &[("views", &north.views_for_position())])?,
                         p.hash_of(&["perception/position_system", "perception/position_user"])?,
                     )?;
-                    let pos = self.ask(req, 1, parse_position).await?;
+                    let pos = self.ask(req, 1, vlm::parse_position).await?;
                     self.ctx.positions.lock().unwrap_or_else(|p| p.into_inner()).insert(key, pos.clone());
                     pos
                 }
@@ -496,19 +496,6 @@ impl Runner<'_> {
         rec.target_phrase = Some(target);
         Ok(())
     }
-}
-
-fn parse_position(s: &str) -> Result<String, String> {
-    for line in s.lines() {
-        let l = line.trim().trim_matches('*').trim();
-        if l.len() > 8 && l[..8].eq_ignore_ascii_case("position") {
-            let v = l[8..].trim_start_matches(|c: char| c == '*' || c == ':' || c.is_whitespace()).trim_matches(|c: char| c == '.' || c == '*' || c.is_whitespace());
-            if !v.is_empty() {
-                return Ok(v.to_string());
-            }
-        }
-    }
-    Err("expected `Position: <kind of place>`".into())
 }
 
 fn sector_offset(s: Sector) -> f64 {

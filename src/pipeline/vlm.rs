@@ -64,7 +64,8 @@ pub fn parse_descriptions(reply: &str) -> Result<[String; 4], String> {
     Ok(out.map(|o| o.unwrap_or_default()))
 }
 
-fn parse_position(s: &str) -> Result<String, String> {
+/// Parse `Position: <kind of place>` (the position prompts of both perception sources).
+pub fn parse_position(s: &str) -> Result<String, String> {
     for line in s.lines() {
         let l = line.trim().trim_matches('*').trim();
         if l.len() > 8 && l[..8].eq_ignore_ascii_case("position") {
