@@ -39,6 +39,18 @@ enum Command {
     Eval(EvalArgs),
     /// Run the vlm perception source offline and write a precomputed observations file
     Perceive(PerceiveArgs),
+    /// Join the shards of one run into a run directory (metrics recomputed from the records)
+    Merge {
+        /// The shards' run directories
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// The merged run directory
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Print the metrics as one JSON object
+        #[arg(long)]
+        json: bool,
+    },
     /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
     Llm {
         #[command(subcommand)]
@@ -70,6 +82,10 @@ struct EvalArgs {
     /// The experiment file (configs/*.toml)
     #[arg(long, value_name = "FILE", required_unless_present = "resume")]
     config: Option<PathBuf>,
+    /// Run shard I of N of the selected episodes, written I/N (default: from
+    /// SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT, or JOB_COMPLETION_INDEX/FLEXVLN_SHARD_COUNT)
+    #[arg(long, value_name = "I/N")]
+    shard: Option<String>,
     /// Continue the run in this directory (finished episodes are kept; the manifest must match)
     #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "out", "limit", "episodes"])]
     resume: Option<PathBuf>,
@@ -260,6 +276,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Baseline(args) => run_baseline(&root, args),
         Command::Episodes(args) => episodes(&root, args),
         Command::Eval(args) => run_eval(&root, args),
+        Command::Merge { runs, out, json } => {
+            let m = flexvln::pipeline::merge::merge(&root, &runs, &out)?;
+            if json {
+                println!("{}", m.metrics);
+            } else {
+                println!("{} episodes merged into {}", m.episodes, out.display());
+                println!("metrics: {}", m.metrics);
+                print!("{}", m.ledger.table());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Perceive(args) => {
             let opts = flexvln::pipeline::perceive::PerceiveOptions {
                 config: args.config,
@@ -512,6 +539,9 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
     opts.concurrency = args.concurrency;
     opts.max_usd = args.max_usd;
     opts.progress = progress;
+    if args.resume.is_none() {
+        opts.shard = shard_of(args.shard.as_deref())?;
+    }
     let s = flexvln::pipeline::run::eval(root, &opts)?;
     if args.json {
         println!("{}", s.metrics);
@@ -527,4 +557,23 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
         print!("{}", s.ledger.table());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `--shard I/N`, else the array-job environment of Slurm or Kubernetes.
+fn shard_of(flag: Option<&str>) -> Result<Option<(usize, usize)>> {
+    let parse = |s: &str| -> Result<(usize, usize)> {
+        let (i, n) = s.split_once('/').with_context(|| format!("--shard {s}: expected I/N, e.g. 0/4"))?;
+        Ok((i.trim().parse().with_context(|| format!("--shard {s}: I is not a number"))?, n.trim().parse().with_context(|| format!("--shard {s}: N is not a number"))?))
+    };
+    if let Some(f) = flag {
+        return parse(f).map(Some);
+    }
+    let var = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+    if let (Some(i), Some(n)) = (var("SLURM_ARRAY_TASK_ID"), var("SLURM_ARRAY_TASK_COUNT")) {
+        return parse(&format!("{i}/{n}")).map(Some);
+    }
+    if let (Some(i), Some(n)) = (var("JOB_COMPLETION_INDEX"), var("FLEXVLN_SHARD_COUNT")) {
+        return parse(&format!("{i}/{n}")).map(Some);
+    }
+    Ok(None)
 }

@@ -490,3 +490,43 @@ fn a_run_killed_with_sigkill_resumes_with_every_episode_once_and_the_same_metric
     let o = run(&["eval", "--config", ca.to_str().unwrap(), "--out", ra.to_str().unwrap(), "--limit", "2"]);
     assert!(!o.status.success() && stderr(&o).contains("--resume"), "{}", stderr(&o));
 }
+
+#[test]
+fn shards_merge_into_the_unsharded_run_and_bad_merges_are_refused() {
+    let Some(data) = shared_data() else { return };
+    let server = MockServer::spawn(MockConfig { responder: Responder::from_fn(polite), ..Default::default() }).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), &server.base_url(), "[locator]\nranker = \"none\"\n");
+    let root = DataRoot::at(&data);
+    let go = |out: &str, shard: Option<(usize, usize)>| eval(&root, &EvalOptions { config: config.clone(), out: dir.path().join(out), limit: Some(9), shard, ..Default::default() }).unwrap();
+    let whole = go("whole", None);
+    let parts: Vec<_> = (0..3).map(|i| go(&format!("shard{i}"), Some((i, 3)))).collect();
+    assert_eq!(parts.iter().map(|p| p.episodes).sum::<usize>(), 9);
+    assert!(parts.iter().all(|p| p.episodes == 3), "round-robin shards are even");
+    let shard_dirs: Vec<PathBuf> = (0..3).map(|i| dir.path().join(format!("shard{i}"))).collect();
+    let merged = flexvln::pipeline::merge::merge(&root, &shard_dirs, &dir.path().join("merged")).unwrap();
+    assert_eq!(merged.episodes, 9);
+    assert_eq!(merged.metrics, whole.metrics, "metrics recomputed from the records equal the unsharded run's");
+    assert_eq!(merged.ledger.total.calls, parts.iter().map(|p| p.ledger.total.calls).sum::<u64>());
+    // The same shard twice: duplicates.
+    let err = flexvln::pipeline::merge::merge(&root, &[shard_dirs[0].clone(), shard_dirs[0].clone()], &dir.path().join("dup")).unwrap_err().to_string();
+    assert!(err.contains("also in another shard"), "{err}");
+    // A shard of another experiment: refused.
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, std::fs::read_to_string(&config).unwrap().replace("concurrency = 4", "concurrency = 2")).unwrap();
+    eval(&root, &EvalOptions { config: other, out: dir.path().join("foreign"), limit: Some(9), shard: Some((1, 3)), ..Default::default() }).unwrap();
+    let err = flexvln::pipeline::merge::merge(&root, &[shard_dirs[0].clone(), dir.path().join("foreign")], &dir.path().join("mixed")).unwrap_err().to_string();
+    assert!(err.contains("not a shard of the same run") && err.contains("config_sha256"), "{err}");
+    // The binary takes its shard from Slurm's array variables.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_flexvln"))
+        .args(["--data-dir", data.to_str().unwrap(), "eval", "--config", config.to_str().unwrap(), "--out", dir.path().join("slurm").to_str().unwrap(), "--limit", "9"])
+        .env("SLURM_ARRAY_TASK_ID", "2")
+        .env("SLURM_ARRAY_TASK_COUNT", "3")
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m: Value = serde_json::from_slice(&std::fs::read(dir.path().join("slurm/manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["shard"], serde_json::json!({"index": 2, "count": 3}));
+    assert_eq!(m["episodes"].as_array().unwrap().len(), 3);
+}

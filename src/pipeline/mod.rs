@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod episode;
+pub mod merge;
 pub mod perceive;
 pub mod run;
 pub mod scripted;

@@ -66,6 +66,9 @@ pub struct EvalOptions {
     pub concurrency: Option<usize>,
     pub max_usd: Option<f64>,
     pub progress: bool,
+    /// Run only shard `index` of `count` of the selected episodes (round-robin, so every
+    /// shard gets a mix of scans).
+    pub shard: Option<(usize, usize)>,
     /// Continue the run in `out` (its manifest must match): finished episodes are kept,
     /// the others (and those a fatal error stopped) run.
     pub resume: bool,
@@ -114,7 +117,7 @@ impl EvalOptions {
     }
 }
 
-fn read_manifest(dir: &Path) -> Result<serde_json::Value, EvalError> {
+pub(crate) fn read_manifest(dir: &Path) -> Result<serde_json::Value, EvalError> {
     let p = dir.join("manifest.json");
     let bytes = std::fs::read(&p).map_err(|e| io(&p, format!("{e} (is this a run directory?)")))?;
     serde_json::from_slice(&bytes).map_err(|e| io(&p, e))
@@ -160,6 +163,9 @@ pub fn read_episode_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError
     Ok(out)
 }
 
+/// What `metrics.json` says when perception used ground-truth annotations.
+pub const ORACLE_NOTE: &str = "REVERIE ground-truth object annotations (an oracle detector, stronger than the paper's Faster R-CNN)";
+
 /// What a finished run reports.
 #[derive(Debug, Clone)]
 pub struct EvalSummary {
@@ -190,7 +196,7 @@ async fn restarts(m: &ModelActors) -> u32 {
 }
 
 /// Write `bytes` to `path` atomically.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
     let tmp = path.with_extension("tmp");
     std::fs::write(&tmp, bytes).map_err(|e| io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| io(path, e))
@@ -227,6 +233,13 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     if let Some(n) = opts.limit {
         episodes.truncate(n);
     }
+    let selection_sha256 = hex::encode(Sha256::digest(episodes.iter().map(|e| e.instr_id.as_str()).collect::<Vec<_>>().join("\n").as_bytes()));
+    if let Some((index, count)) = opts.shard {
+        if count == 0 || index >= count {
+            return Err(EvalError::Selection(format!("--shard {index}/{count}: expected i/n with 0 <= i < n")));
+        }
+        episodes = episodes.into_iter().enumerate().filter(|(i, _)| i % count == index).map(|(_, e)| e).collect();
+    }
     let embedder: Option<crate::actors::models::EmbedderFactory> = match (config.locator.ranker, kind) {
         (Ranker::Minilm, crate::benchmark::DatasetKind::Reverie) => {
             // Load once here so that a missing model is an error before any episode runs;
@@ -255,6 +268,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         "dataset": kind.name(),
         "split": config.run.split,
         "episodes": episodes.iter().map(|e| e.instr_id.clone()).collect::<Vec<_>>(),
+        "selection_sha256": selection_sha256,
+        "shard": opts.shard.map(|(i, n)| json!({"index": i, "count": n})),
         "started_unix_s": std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
         "perception_note": "annotations perception uses REVERIE's ground-truth object annotations (an oracle detector)",
     });
@@ -274,6 +289,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
             )));
         }
         manifest["started_unix_s"] = old["started_unix_s"].clone();
+        manifest["selection_sha256"] = old["selection_sha256"].clone();
+        manifest["shard"] = old["shard"].clone();
         let mut resumed = old["resumed_unix_s"].as_array().cloned().unwrap_or_default();
         resumed.push(json!(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)));
         manifest["resumed_unix_s"] = json!(resumed);
@@ -415,7 +432,7 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     let mut metrics = report.to_json();
     // Results made with ground-truth annotations must say so.
     if config.perception.source != crate::pipeline::config::PerceptionSource::Precomputed {
-        metrics["perception_objects"] = "REVERIE ground-truth object annotations (an oracle detector, stronger than the paper's Faster R-CNN)".into();
+        metrics["perception_objects"] = ORACLE_NOTE.into();
     }
     write_atomic(&opts.out.join("metrics.json"), serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice())?;
     let mut end_reasons = std::collections::BTreeMap::new();
