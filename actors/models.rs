@@ -191,15 +191,7 @@ impl Handler<Follow> for FollowerActor {
         let model = &mut self.model;
         match std::panic::catch_unwind(AssertUnwindSafe(|| {
             let g = graphs.get(&m.scan).ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
-            let objects_at = |n: NodeIx| -> Vec<String> {
-                let mut v: Vec<String> = Vec::new();
-                for o in objects.objects_at(&m.scan, g.id(n)) {
-                    if !o.visible_pos.is_empty() && !v.contains(&o.name) {
-                        v.push(o.name.clone());
-                    }
-                }
-                v
-            };
+            let objects_at = |n: NodeIx| objects.visible_names(&m.scan, g.id(n));
             let input = FollowerInput { graph: g, current: m.current, heading: m.heading, guidance: &m.guidance, moves: m.moves, visited: &m.visited, objects_at: &objects_at };
             Ok(model.propose(&input))
         })) {
@@ -245,17 +237,23 @@ impl Supervised for EnsembleActor {
 #[rtype(result = "Result<Vec<Proposal>, ModelError>")]
 pub struct Propose(pub Follow);
 
-/// Ask one follower, again after a crash (the supervisor restarts it meanwhile).
-async fn ask_follower(f: Addr<FollowerActor>, m: Follow) -> Result<Proposal, ModelError> {
-    let mut last = ModelError::Crashed("follower");
-    for attempt in 0..4u64 {
-        match f.send(m.clone()).await {
-            Ok(Ok(p)) => return Ok(p),
-            Ok(Err(e @ ModelError::Failed(_))) => return Err(e),
+/// Send to a supervised model actor, again (a few times) while it restarts after a crash.
+/// Failures that are the request's own (`Failed`, `Llm`) are returned at once.
+pub async fn ask_actor<A, M, T>(addr: &Addr<A>, make: impl Fn() -> M) -> Result<T, ModelError>
+where
+    A: Actor<Context = Context<A>> + Handler<M>,
+    M: Message<Result = Result<T, ModelError>> + Send + 'static,
+    T: Send + 'static,
+{
+    let mut last = ModelError::Crashed("model");
+    for attempt in 0..5u64 {
+        match addr.send(make()).await {
+            Ok(Ok(v)) => return Ok(v),
+            Ok(Err(e @ (ModelError::Failed(_) | ModelError::Llm(_)))) => return Err(e),
             Ok(Err(e)) => last = e,
-            Err(_) => last = ModelError::Crashed("follower"),
+            Err(_) => {}
         }
-        tokio::time::sleep(std::time::Duration::from_millis(20 * (attempt + 1))).await;
+        tokio::time::sleep(std::time::Duration::from_millis(25 * (attempt + 1))).await;
     }
     Err(last)
 }
@@ -264,7 +262,10 @@ impl Handler<Propose> for EnsembleActor {
     type Result = ResponseFuture<Result<Vec<Proposal>, ModelError>>;
     fn handle(&mut self, m: Propose, _: &mut Self::Context) -> Self::Result {
         let followers = self.followers.clone();
-        Box::pin(async move { futures::future::join_all(followers.into_iter().map(|f| ask_follower(f, m.0.clone()))).await.into_iter().collect() })
+        Box::pin(async move {
+            let asks = followers.iter().map(|f| ask_actor(f, || m.0.clone()));
+            futures::future::join_all(asks).await.into_iter().collect()
+        })
     }
 }
 

@@ -76,6 +76,18 @@ impl ObjectIndex {
         self.by_viewpoint.get(&format!("{scan}_{viewpoint}")).map(Vec::as_slice).unwrap_or(&[])
     }
 
+    /// Distinct names of the objects visible (non-empty `visible_pos`) from a viewpoint, in
+    /// file order.
+    pub fn visible_names(&self, scan: &str, viewpoint: &str) -> Vec<String> {
+        let mut names: Vec<String> = Vec::new();
+        for o in self.objects_at(scan, viewpoint) {
+            if !o.visible_pos.is_empty() && !names.contains(&o.name) {
+                names.push(o.name.clone());
+            }
+        }
+        names
+    }
+
     /// Whether `obj_id` is visible (non-empty `visible_pos`) from `viewpoint`.
     pub fn is_visible(&self, scan: &str, viewpoint: &str, obj_id: &str) -> bool {
         self.objects_at(scan, viewpoint).iter().any(|o| o.obj_id == obj_id && !o.visible_pos.is_empty())

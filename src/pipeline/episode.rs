@@ -14,7 +14,7 @@ use std::sync::{Arc, Mutex};
 
 use crate::actors::gateway::{Chat, LlmGatewayActor};
 use crate::actors::models::{
-    EmbedderFactory, EnsembleActor, Follow, FollowerActor, FollowerFactory, LocatorActor, ModelError, PerceptionActor, Perceive, Plan, PlannerActor,
+    ask_actor, EmbedderFactory, EnsembleActor, Follow, FollowerActor, FollowerFactory, LocatorActor, ModelError, PerceptionActor, Perceive, Plan, PlannerActor,
     Propose, Rank, VerifierActor, Verify,
 };
 use crate::agent::flexvln::precomputed::{bucket, PrecomputedObservations};
@@ -97,25 +97,6 @@ impl ModelActors {
     }
 }
 
-/// Send to a supervised model actor, again (a few times) while it restarts after a crash.
-async fn ask_actor<A, M, T>(addr: &Addr<A>, make: impl Fn() -> M) -> Result<T, ModelError>
-where
-    A: actix::Actor<Context = actix::Context<A>> + actix::Handler<M>,
-    M: actix::Message<Result = Result<T, ModelError>> + Send + 'static,
-    T: Send + 'static,
-{
-    let mut last = ModelError::Crashed("model");
-    for attempt in 0..5u64 {
-        match addr.send(make()).await {
-            Ok(Ok(v)) => return Ok(v),
-            Ok(Err(e @ (ModelError::Failed(_) | ModelError::Llm(_)))) => return Err(e),
-            Ok(Err(e)) => last = e,
-            Err(_) => {}
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(25 * (attempt + 1))).await;
-    }
-    Err(last)
-}
 
 impl PipelineContext {
     pub fn new(config: ExperimentConfig, prompts: PromptSet, graphs: Arc<HashMap<String, Arc<NavGraph>>>, objects: Arc<ObjectIndex>, models: ModelActors) -> PipelineContext {
@@ -254,13 +235,7 @@ impl Runner<'_> {
     }
 
     fn object_names(&self, ix: NodeIx) -> Vec<String> {
-        let mut names: Vec<String> = Vec::new();
-        for o in self.ctx.objects.objects_at(&self.ep.scan, self.graph.id(ix)) {
-            if !o.visible_pos.is_empty() && !names.contains(&o.name) {
-                names.push(o.name.clone());
-            }
-        }
-        names
+        self.ctx.objects.visible_names(&self.ep.scan, self.graph.id(ix))
     }
 
     /// The `vlm` perception of `ix` at `heading`'s bucket, memoised.

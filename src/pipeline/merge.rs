@@ -9,12 +9,11 @@ use serde_json::json;
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
-use crate::benchmark::score::{score_entries, ScoreOptions, ScoringContext};
-use crate::benchmark::submission;
+use crate::benchmark::score::ScoringContext;
 use crate::datadir::DataRoot;
 use crate::llm::{Ledger, LedgerSummary};
 use crate::pipeline::episode::EpisodeRecord;
-use crate::pipeline::run::{read_episode_records, read_manifest, write_atomic, EvalError};
+use crate::pipeline::run::{read_episode_records, read_manifest, write_atomic, write_results, EvalError};
 
 /// What a merge produced.
 #[derive(Debug, Clone)]
@@ -57,25 +56,11 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
     let dataset: crate::benchmark::DatasetKind = base["dataset"].as_str().unwrap_or("").parse().map_err(EvalError::Selection)?;
     let split = base["split"].as_str().unwrap_or("").to_string();
     let scoring = ScoringContext::load(root, dataset, &split)?;
-    let order: std::collections::HashMap<&str, usize> = scoring.episodes.iter().enumerate().map(|(i, e)| (e.instr_id.as_str(), i)).collect();
-    records.sort_by_key(|r| order.get(r.instr_id.as_str()).copied().unwrap_or(usize::MAX));
-    let mut entries: Vec<_> = records.iter().map(EpisodeRecord::entry).collect();
-    if entries.iter().any(|e| e.pred_obj_id.is_some()) {
-        for e in &mut entries {
-            e.pred_obj_id.get_or_insert_with(|| "-1".to_string());
-        }
-    }
     std::fs::create_dir_all(out).map_err(|e| EvalError::Io { path: out.to_path_buf(), message: e.to_string() })?;
-    let report = score_entries(&scoring, &entries, ScoreOptions { expand: false, allow_missing: entries.len() < scoring.episodes.len() }, "merged submission")?;
-    let mut metrics = report.to_json();
-    if base["config"]["perception"]["source"] != "precomputed" {
-        metrics["perception_objects"] = crate::pipeline::run::ORACLE_NOTE.into();
-    }
+    let metrics = write_results(&scoring, &mut records, base["config"]["perception"]["source"] != "precomputed", out)?;
     let lines = |it: &mut dyn Iterator<Item = String>| it.map(|l| l + "\n").collect::<String>();
     write_atomic(&out.join("episodes.jsonl"), lines(&mut records.iter().filter_map(|r| serde_json::to_string(r).ok())).as_bytes())?;
     write_atomic(&out.join("ledger.jsonl"), lines(&mut calls.iter().filter_map(|c| serde_json::to_string(c).ok())).as_bytes())?;
-    write_atomic(&out.join("submission.json"), serde_json::to_vec(&submission::to_json(dataset, &entries)).unwrap_or_default().as_slice())?;
-    write_atomic(&out.join("metrics.json"), serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice())?;
     let mut manifest = base.clone();
     manifest["shard"] = serde_json::Value::Null;
     manifest["merged_from"] = json!(runs.iter().map(|r| r.display().to_string()).collect::<Vec<_>>());

@@ -163,6 +163,32 @@ pub fn read_episode_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError
     Ok(out)
 }
 
+/// Put `records` in split order and write `submission.json` and `metrics.json` (the
+/// scorer's own output, over all the records) into `out`; returns the metrics. Used by
+/// `eval` and `merge` alike.
+pub(crate) fn write_results(scoring: &ScoringContext, records: &mut [EpisodeRecord], oracle: bool, out: &Path) -> Result<serde_json::Value, EvalError> {
+    let order: HashMap<&str, usize> = scoring.episodes.iter().enumerate().map(|(i, e)| (e.instr_id.as_str(), i)).collect();
+    records.sort_by_key(|r| order.get(r.instr_id.as_str()).copied().unwrap_or(usize::MAX));
+    let mut entries: Vec<_> = records.iter().map(EpisodeRecord::entry).collect();
+    // REVERIE scores grounding only when every entry names an object: an episode that ended
+    // before locating anything names none (-1).
+    if entries.iter().any(|e| e.pred_obj_id.is_some()) {
+        for e in &mut entries {
+            e.pred_obj_id.get_or_insert_with(|| "-1".to_string());
+        }
+    }
+    let sub = submission::to_json(scoring.dataset, &entries);
+    write_atomic(&out.join("submission.json"), serde_json::to_vec(&sub).unwrap_or_default().as_slice())?;
+    let opts = ScoreOptions { expand: false, allow_missing: entries.len() < scoring.episodes.len() };
+    let mut metrics = score_entries(scoring, &entries, opts, "submission.json")?.to_json();
+    // Results made with ground-truth annotations must say so.
+    if oracle {
+        metrics["perception_objects"] = ORACLE_NOTE.into();
+    }
+    write_atomic(&out.join("metrics.json"), serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice())?;
+    Ok(metrics)
+}
+
 /// What `metrics.json` says when perception used ground-truth annotations.
 pub const ORACLE_NOTE: &str = "REVERIE ground-truth object annotations (an oracle detector, stronger than the paper's Faster R-CNN)";
 
@@ -414,27 +440,10 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     bar.finish_and_clear();
     ledger.flush()?;
     // Submission in split order, metrics by the scorer.
-    let order: HashMap<&str, usize> = scoring.episodes.iter().enumerate().map(|(i, e)| (e.instr_id.as_str(), i)).collect();
     let mut sorted = previous;
     sorted.extend(records.iter().cloned());
-    sorted.sort_by_key(|r| order.get(r.instr_id.as_str()).copied().unwrap_or(usize::MAX));
-    let mut entries: Vec<_> = sorted.iter().map(EpisodeRecord::entry).collect();
-    // REVERIE scores grounding only when every entry names an object: an episode that ended
-    // before locating anything names none (-1).
-    if entries.iter().any(|e| e.pred_obj_id.is_some()) {
-        for e in &mut entries {
-            e.pred_obj_id.get_or_insert_with(|| "-1".to_string());
-        }
-    }
-    let sub = submission::to_json(kind, &entries);
-    write_atomic(&opts.out.join("submission.json"), serde_json::to_vec(&sub).unwrap_or_default().as_slice())?;
-    let report = score_entries(&scoring, &entries, ScoreOptions { expand: false, allow_missing: entries.len() < scoring.episodes.len() }, "submission.json")?;
-    let mut metrics = report.to_json();
-    // Results made with ground-truth annotations must say so.
-    if config.perception.source != crate::pipeline::config::PerceptionSource::Precomputed {
-        metrics["perception_objects"] = ORACLE_NOTE.into();
-    }
-    write_atomic(&opts.out.join("metrics.json"), serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice())?;
+    let oracle = config.perception.source != crate::pipeline::config::PerceptionSource::Precomputed;
+    let metrics = write_results(&scoring, &mut sorted, oracle, &opts.out)?;
     let mut end_reasons = std::collections::BTreeMap::new();
     for r in &sorted {
         *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
