@@ -4,7 +4,7 @@
 
 use futures::StreamExt;
 use serde_json::json;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use crate::actors::gateway::{GatewayFactory, LlmGatewayActor};
@@ -14,7 +14,7 @@ use crate::env::{GraphStore, NodeIx};
 use crate::llm::cache::ResponseCache;
 use crate::llm::{ExperimentConfig, Gateway, GatewayOptions, Ledger};
 use crate::pipeline::config::PerceptionSource;
-use crate::pipeline::run::EvalError;
+use crate::pipeline::run::{write_atomic, EvalError};
 use crate::pipeline::vlm::{self, VlmInputs};
 use crate::prompts::PromptSet;
 
@@ -112,10 +112,4 @@ pub fn perceive(root: &DataRoot, opts: &PerceiveOptions) -> Result<usize, EvalEr
     }
     write_atomic(&opts.out, text.as_bytes())?;
     Ok(written)
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| EvalError::Io { path: tmp.clone(), message: e.to_string() })?;
-    std::fs::rename(&tmp, path).map_err(|e| EvalError::Io { path: path.to_path_buf(), message: e.to_string() })
 }
