@@ -16,6 +16,7 @@ pub mod metrics;
 pub mod objects;
 pub mod record;
 pub mod score;
+pub mod subset;
 pub mod submission;
 
 pub use episode::{DatasetKind, Episode, Goal, SoonTarget};

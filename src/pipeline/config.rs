@@ -8,6 +8,7 @@
 //! concurrency = 64            # episodes in flight
 //! max_steps = 30              # global cap on moves per episode
 //! seed = 0
+//! subset = "all"             # all | ablation100 (10 scenes x 10 episodes, seeded by `seed`)
 //!
 //! [perception]
 //! source = "annotations"      # annotations: REVERIE BBoxes.json objects (an oracle detector); precomputed: `file`
@@ -76,6 +77,9 @@ pub struct RunConfig {
     pub max_steps: usize,
     #[serde(default)]
     pub seed: u64,
+    /// `all` or `ablation100` (the paper's 100-episode ablation split, seeded by `seed`).
+    #[serde(default)]
+    pub subset: crate::benchmark::subset::Subset,
 }
 
 fn d_dataset() -> DatasetName {
@@ -105,7 +109,7 @@ impl DatasetName {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { dataset: d_dataset(), split: d_split(), concurrency: d_concurrency(), max_steps: d_max_steps(), seed: 0 }
+        RunConfig { dataset: d_dataset(), split: d_split(), concurrency: d_concurrency(), max_steps: d_max_steps(), seed: 0, subset: Default::default() }
     }
 }
 

@@ -247,7 +247,7 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         None => Arc::new(ObjectIndex::load(&root.reverie_bboxes())?),
     };
     // Episode selection.
-    let mut episodes = scoring.episodes.clone();
+    let mut episodes = config.run.subset.select(&scoring.episodes, config.run.seed);
     if let Some(ids) = &opts.episodes {
         let known: std::collections::HashSet<&str> = episodes.iter().map(|e| e.instr_id.as_str()).collect();
         if let Some(bad) = ids.iter().find(|i| !known.contains(i.as_str())) {
