@@ -1,25 +1,42 @@
 #!/usr/bin/env bash
-# The main job (README "Run it"): build, check the data, and score the sanity baselines
-# on the validation-unseen splits of REVERIE, R2R and CVDN-target. Idempotent.
+# The main job (README "Two commands"), on a fresh machine with no API key. Idempotently sets up
+# what it needs: the release build, ONNX Runtime and the MiniLM embedding model
+# (scripts/setup_models.sh), llama.cpp's llama-server and SmolLM2-135M-Instruct
+# (scripts/setup_llm.sh), and the REVERIE data (checked, fetched if missing). Then runs the
+# whole FlexVLN pipeline (perception, planner, verifier, follower ensemble with arbitration,
+# locator) on the first 10 episodes of REVERIE val_unseen's 100-episode ablation split with the
+# local engine, and prints metrics, LLM calls, tokens, cost and time, and the report's path.
+#
+#   FLEXVLN_QUICKSTART_EPISODES=N   run N episodes instead of 10
+#   FLEXVLN_QUICKSTART_CONFIG=FILE  another experiment file (e.g. configs/reverie_val_unseen_gpt4o.toml)
+#   FLEXVLN_OUT=DIR                 the run directory (default runs/quickstart-<time>)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-cargo build --release --locked
-bin=target/release/flexvln
+episodes="${FLEXVLN_QUICKSTART_EPISODES:-10}"
+config="${FLEXVLN_QUICKSTART_CONFIG:-configs/reverie_local_smollm2.toml}"
 export RUST_LOG="${RUST_LOG:-warn}"
-out=${FLEXVLN_OUT:-runs/quickstart}
-mkdir -p "$out"
 
-# Fetch whatever is missing (a no-op when the data root already verifies).
-"$bin" data check >/dev/null 2>&1 || "$bin" data fetch --only connectivity,reverie,r2r,cvdn
-"$bin" data check --only connectivity,reverie,r2r,cvdn | tail -n 1
+cargo build --release --locked
+bin="${CARGO_TARGET_DIR:-target}/release/flexvln"
 
-for dataset in reverie r2r cvdn; do
-    for agent in shortest random; do
-        "$bin" baseline --agent "$agent" --dataset "$dataset" --split val_unseen --seed 0 \
-            --out "$out/${agent}_${dataset}_val_unseen.json"
-        echo "== $agent baseline"
-        "$bin" score --dataset "$dataset" --split val_unseen "$out/${agent}_${dataset}_val_unseen.json"
-    done
-done
-echo "submissions written to $out/"
+# The embedding model of the Object Locator and ONNX Runtime; the local engine and its model.
+bash scripts/setup_models.sh >/dev/null
+export ORT_DYLIB_PATH="${ORT_DYLIB_PATH:-${FLEXVLN_MODELS:-$PWD/models}/onnxruntime/libonnxruntime.so.1.31.1}"
+bash scripts/setup_llm.sh >/dev/null
+
+# The data root (`flexvln data check` says which); fetched only when something is missing.
+"$bin" data check --only connectivity,reverie >/dev/null 2>&1 || "$bin" data fetch --only connectivity,reverie
+"$bin" data check --only connectivity,reverie | tail -n 1
+
+out="${FLEXVLN_OUT:-runs/quickstart-$(date +%Y%m%d-%H%M%S)}"
+echo "== FlexVLN on REVERIE val_unseen (ablation split, first $episodes episodes) with $config"
+"$bin" eval --config "$config" --limit "$episodes" --out "$out"
+
+# The HTML report, where this build has `flexvln report`.
+if "$bin" report --help >/dev/null 2>&1; then
+    "$bin" report "$out" --out "$out/report.html"
+    echo "report: $out/report.html"
+else
+    echo "run directory: $out (episodes.jsonl, ledger.jsonl, metrics.json, submission.json)"
+fi

@@ -443,6 +443,9 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
     llm.validate(args.config.as_deref().unwrap_or(Path::new("(flags)")))?;
     let ledger = std::sync::Arc::new(flexvln::llm::Ledger::open("bench", args.ledger.as_deref())?);
     let cache = std::sync::Arc::new(flexvln::llm::cache::ResponseCache::new(CacheMode::Off, "."));
+    // A model with spawn = true: its engine runs for the bench (log next to the ledger).
+    let log_dir = args.ledger.as_deref().and_then(Path::parent).filter(|p| !p.as_os_str().is_empty()).map(Path::to_path_buf).unwrap_or_else(std::env::temp_dir);
+    let engines = flexvln::llm::engine::Engines::start(&llm, &log_dir)?;
     let opts = flexvln::llm::bench::BenchOptions {
         model: key,
         requests: args.requests,
@@ -454,7 +457,7 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
     };
     let report = actix::System::new().block_on(async {
         let l = ledger.clone();
-        let gw_opts = flexvln::llm::GatewayOptions { max_usd: args.max_usd, ..Default::default() };
+        let gw_opts = flexvln::llm::GatewayOptions { max_usd: args.max_usd, engines: engines.clone(), ..Default::default() };
         let factory: flexvln::actors::gateway::GatewayFactory = std::sync::Arc::new(move || {
             flexvln::llm::Gateway::build(&llm, cache.clone(), l.clone(), &gw_opts)
         });
@@ -553,7 +556,15 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
         if s.model_restarts > 0 {
             println!("model actors restarted {} time(s)", s.model_restarts);
         }
+        if s.engine_restarts > 0 {
+            println!("local engines restarted {} time(s) after a crash", s.engine_restarts);
+        }
         println!("LLM: {} calls ({} cache hits), {} tokens, ${:.4}, {:.1} s inference", t.calls, t.cache_hits, t.total_tokens(), t.cost_usd, t.inference_s);
+        let n = s.episodes.max(1) as f64;
+        println!("per episode: {:.1} LLM calls, {:.0} tokens, {:.1} s wall", t.calls as f64 / n, t.total_tokens() as f64 / n, s.wall_s / n);
+        if t.cost_usd == 0.0 && t.calls > t.cache_hits {
+            println!("cost: $0 (no prices are configured for these models: a local engine costs only its machine time)");
+        }
         print!("{}", s.ledger.table());
     }
     Ok(ExitCode::SUCCESS)

@@ -1,8 +1,8 @@
 //! The content-addressed response cache.
 //!
 //! Key = SHA-256 of the canonical request: schema version, provider model name, messages
-//! (images by content hash), temperature, max_tokens, response_format, the prompt-template
-//! hash, and the sample index when temperature > 0. Entries live at
+//! (images by content hash), temperature, max_tokens, response_format, the reply schema when
+//! there is one, the prompt-template hash, and the sample index when temperature > 0. Entries live at
 //! `<dir>/<key[0..2]>/<key>.json`. Only successful replies are stored; API keys and headers
 //! never are. A write goes to a unique temporary file in the same directory and is renamed
 //! into place, so a crash leaves no torn entry and concurrent writers of one key are safe
@@ -49,6 +49,10 @@ pub fn canonical(req: &ChatRequest, provider_model: &str, temperature: f64, max_
     });
     if temperature > 0.0 {
         v["sample"] = req.sample_index.into();
+    }
+    // Only when present, so that the keys of requests without a schema are unchanged.
+    if let Some(s) = &req.schema {
+        v["schema"] = json!({"name": s.name, "schema": s.schema});
     }
     v
 }

@@ -16,6 +16,19 @@
 //! price_output_per_mtok = 0.60
 //! image_tokens = 765                # token estimate charged per image part
 //! tokenizer = "auto"                # auto | o200k_base | cl100k_base | estimate
+//! provider = "openai"               # openai | vllm | llama-server | ollama (what speaks at base_url)
+//! structured = "off"                # off | json_schema | vllm_guided (see crate::llm::structured)
+//!
+//! [llm.models.local]                # a llama.cpp engine that flexvln starts and stops itself
+//! provider = "llama-server"
+//! model = "SmolLM2-135M-Instruct"
+//! spawn = true                      # false: use the engine at base_url (run by you)
+//! model_path = "llm/SmolLM2-135M-Instruct.Q4_1.gguf"   # relative: under the models root
+//! structured = "json_schema"
+//! [llm.models.local.engine]         # optional tuning of the spawned engine (crate::llm::engine)
+//! parallel = 2                      # server slots (keep max_in_flight equal)
+//! ctx_size = 8192                   # KV cache, shared by the slots
+//! threads = 2                       # default: the CPUs available
 //!
 //! [llm.roles]                       # optional: role -> model key
 //! planner = "planner"
@@ -109,6 +122,45 @@ pub struct ModelConfig {
     pub image_tokens: u32,
     #[serde(default)]
     pub tokenizer: Tokenizer,
+    /// What serves this model (decides the request extras and what `structured` may be).
+    #[serde(default)]
+    pub provider: Provider,
+    /// How replies are constrained to a JSON schema, if at all.
+    #[serde(default)]
+    pub structured: super::structured::StructuredMode,
+    /// Start (and supervise, and stop) a local `llama-server` for this model.
+    #[serde(default)]
+    pub spawn: bool,
+    /// The GGUF file the spawned engine loads (relative paths: under the models root).
+    #[serde(default)]
+    pub model_path: Option<PathBuf>,
+    /// Options of the spawned engine.
+    #[serde(default)]
+    pub engine: super::engine::EngineConfig,
+}
+
+/// Who answers at a model's `base_url`. All speak OpenAI's chat-completions API; the
+/// differences that matter are the structured-output forms they accept and the extras they
+/// understand (`llama-server` gets `cache_prompt`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Provider {
+    #[default]
+    Openai,
+    Vllm,
+    LlamaServer,
+    Ollama,
+}
+
+impl Provider {
+    pub fn name(self) -> &'static str {
+        match self {
+            Provider::Openai => "openai",
+            Provider::Vllm => "vllm",
+            Provider::LlamaServer => "llama-server",
+            Provider::Ollama => "ollama",
+        }
+    }
 }
 
 fn default_max_tokens() -> u32 {
@@ -142,10 +194,16 @@ impl ModelConfig {
             price_output_per_mtok: 0.0,
             image_tokens: default_image_tokens(),
             tokenizer: Tokenizer::Auto,
+            provider: Provider::Openai,
+            structured: Default::default(),
+            spawn: false,
+            model_path: None,
+            engine: Default::default(),
         }
     }
 
-    /// The endpoint base: configured, else `$OPENAI_BASE_URL`, else OpenAI's.
+    /// The endpoint base: configured, else `$OPENAI_BASE_URL`, else OpenAI's. (A spawned
+    /// engine's address is only known once it runs: see [`super::engine::LocalEngine`].)
     pub fn resolved_base_url(&self) -> String {
         self.base_url
             .clone()
@@ -157,11 +215,23 @@ impl ModelConfig {
 
     /// The name of the variable holding the key: configured, else `OPENAI_API_KEY` when the
     /// model talks to OpenAI's defaults (as OpenAI's SDKs do), else none.
+    /// A spawned engine needs no key.
     pub fn resolved_key_env(&self) -> Option<String> {
         match (&self.api_key_env, &self.base_url) {
             (Some(k), _) => Some(k.clone()),
-            (None, None) => Some("OPENAI_API_KEY".to_string()),
-            (None, Some(_)) => None,
+            (None, None) if !self.spawn => Some("OPENAI_API_KEY".to_string()),
+            (None, _) => None,
+        }
+    }
+
+    /// What the run manifest says of this model: stable across runs (a spawned engine's
+    /// port is not, so its model file stands for it).
+    pub fn describe(&self) -> serde_json::Value {
+        if self.spawn {
+            serde_json::json!({"model": self.model, "provider": self.provider.name(), "spawn": true,
+                "model_path": self.model_path.as_ref().map(|p| p.display().to_string())})
+        } else {
+            serde_json::json!({"model": self.model, "base_url": self.resolved_base_url()})
         }
     }
 
@@ -368,6 +438,24 @@ impl LlmConfig {
             }
             if m.max_in_flight == 0 {
                 return Err(bad(f("max_in_flight"), "a positive integer"));
+            }
+            if m.spawn {
+                if m.provider != Provider::LlamaServer {
+                    return Err(bad(f("spawn"), &format!("spawn = true only with provider = \"llama-server\" (found provider = \"{}\")", m.provider.name())));
+                }
+                if m.model_path.is_none() {
+                    return Err(bad(f("model_path"), "the GGUF file the spawned llama-server loads (spawn = true)"));
+                }
+                if m.base_url.is_some() {
+                    return Err(bad(f("base_url"), "no base_url with spawn = true (the engine gets a free loopback port); set spawn = false to use an engine at base_url"));
+                }
+            }
+            m.engine.validate(&f("engine")).map_err(|(field, expected)| bad(field, &expected))?;
+            if m.structured == super::structured::StructuredMode::VllmGuided && m.provider != Provider::Vllm {
+                return Err(bad(
+                    f("structured"),
+                    &format!("\"json_schema\" or \"off\" for provider = \"{}\" (\"vllm_guided\" is vLLM's own `guided_json`)", m.provider.name()),
+                ));
             }
             for (name, v) in [
                 ("price_input_per_mtok", m.price_input_per_mtok),

@@ -16,6 +16,15 @@
 //! scaled), up to `retry.max_attempts` attempts. `x-ratelimit-remaining-*` /
 //! `x-ratelimit-reset-*` headers resync the model's buckets on every answer.
 //!
+//! A model served by a spawned local engine ([`super::engine::LocalEngine`]) is reached at
+//! the engine's current address, and a retryable failure first waits for the engine to be
+//! healthy again (restarted by its supervisor after a crash), so calls in flight during a
+//! crash are retried on the new process; an engine that was given up fails the run.
+//!
+//! A request's [`ReplySchema`](super::structured::ReplySchema) is written in the form of the
+//! model's `structured` setting (see [`super::structured`]); requests to `llama-server` also
+//! ask for `cache_prompt`.
+//!
 //! The gateway is plain async code; [`crate::actors::gateway::LlmGatewayActor`] runs it
 //! under actix supervision. Build it inside the tokio runtime it will run on: the HTTP client
 //! and the limiters' dispatchers belong to that runtime.
@@ -28,7 +37,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tokio::sync::Semaphore;
 
 use super::cache::{self, CacheEntry, ResponseCache};
-use super::config::{LlmConfig, ModelConfig, RetryConfig};
+use super::config::{LlmConfig, ModelConfig, Provider, RetryConfig};
+use super::engine::{Engines, LocalEngine};
 use super::ledger::{CallRecord, Ledger};
 use super::limiter::RateLimiter;
 use super::request::{ChatReply, ChatRequest, Usage};
@@ -71,6 +81,8 @@ struct ModelRuntime {
     key: String,
     cfg: ModelConfig,
     url: String,
+    /// The spawned engine serving this model, if any (then `url` is unused).
+    engine: Option<Arc<LocalEngine>>,
     api_key: Option<ApiKey>,
     limiter: Arc<RateLimiter>,
     in_flight: Semaphore,
@@ -84,6 +96,17 @@ pub struct GatewayOptions {
     /// Counts calls in flight at the provider (shared, so progress displays can read it and
     /// it survives a gateway restart).
     pub in_flight: Option<Arc<std::sync::atomic::AtomicUsize>>,
+    /// The running engines of the models with `spawn = true` (they outlive gateway restarts).
+    pub engines: Engines,
+}
+
+impl ModelRuntime {
+    fn chat_url(&self) -> String {
+        match &self.engine {
+            Some(e) => format!("{}/chat/completions", e.base_url()),
+            None => self.url.clone(),
+        }
+    }
 }
 
 /// Decrements the in-flight counter when a call ends, however it ends.
@@ -157,10 +180,20 @@ impl Gateway {
                     }
                 },
             };
+            let engine = match (cfg.spawn, opts.engines.get(key)) {
+                (false, _) => None,
+                (true, Some(e)) => Some(e.clone()),
+                (true, None) => {
+                    return Err(LlmError::Config(format!(
+                        "model `{key}` has spawn = true but its engine is not running (start it with flexvln::llm::engine::Engines::start)"
+                    )))
+                }
+            };
             models.insert(
                 key.clone(),
                 ModelRuntime {
                     key: key.clone(),
+                    engine,
                     url: format!("{}/chat/completions", cfg.resolved_base_url()),
                     api_key,
                     limiter: RateLimiter::new(cfg.rpm, cfg.tpm),
@@ -254,7 +287,7 @@ impl Gateway {
         let _permit = m.in_flight.acquire().await.map_err(|_| LlmError::Unavailable)?;
         let _counted = InFlight::enter(inner.in_flight.as_deref());
         queue_wait += permit_wait.elapsed();
-        let body = request_body(&req, &m.cfg.model, temperature, max_tokens);
+        let body = request_body(&req, &m.cfg, temperature, max_tokens);
         let charge = tokens::estimate_prompt(&m.cfg, &req.messages) + u64::from(max_tokens);
         let mut last_err = (None, String::new());
         let mut attempts = 0;
@@ -266,6 +299,7 @@ impl Gateway {
             }
             queue_wait += t.elapsed();
             let call_started = Instant::now();
+            let generation = m.engine.as_ref().map(|e| e.status().generation);
             let outcome = self.attempt(m, &body).await;
             let latency = call_started.elapsed();
             match outcome {
@@ -296,6 +330,18 @@ impl Gateway {
                     m.limiter.settle(charge, 0);
                     record.rate_limited += u32::from(rate_limited);
                     tracing::debug!(model = %m.key, attempt = attempts, ?status, "retrying: {message}");
+                    // A local engine that crashed is being restarted: wait for it, then retry
+                    // at once; one that was given up ends the run.
+                    if let (Some(e), Some(g)) = (&m.engine, generation) {
+                        let timeout = Duration::from_secs_f64(m.cfg.engine.startup_timeout_s);
+                        if let Err(why) = e.recover(g, timeout).await {
+                            return Err(self.fail(record, attempts, queue_wait, status, format!("{message}; {why}"), true));
+                        }
+                        if e.status().generation > g {
+                            last_err = (status, message);
+                            continue;
+                        }
+                    }
                     last_err = (status, message);
                     match retry_after {
                         // The pause holds every call of the model; this one re-queues behind it.
@@ -340,7 +386,7 @@ impl Gateway {
     }
 
     async fn attempt(&self, m: &ModelRuntime, body: &Value) -> Attempt {
-        let mut rb = self.inner.client.post(&m.url).timeout(Duration::from_secs_f64(m.cfg.timeout_s)).json(body);
+        let mut rb = self.inner.client.post(m.chat_url()).timeout(Duration::from_secs_f64(m.cfg.timeout_s)).json(body);
         if let Some(k) = &m.api_key {
             rb = rb.bearer_auth(&k.0);
         }
@@ -372,15 +418,22 @@ enum Attempt {
     Fatal { status: Option<u16>, message: String },
 }
 
-fn request_body(req: &ChatRequest, model: &str, temperature: f64, max_tokens: u32) -> Value {
+fn request_body(req: &ChatRequest, cfg: &ModelConfig, temperature: f64, max_tokens: u32) -> Value {
     let mut body = json!({
-        "model": model,
+        "model": cfg.model,
         "messages": req.messages.iter().map(|m| m.to_wire()).collect::<Vec<_>>(),
         "temperature": temperature,
         "max_tokens": max_tokens,
     });
     if let Some(rf) = &req.response_format {
         body["response_format"] = rf.clone();
+    }
+    if let Some(schema) = &req.schema {
+        super::structured::apply(cfg.structured, cfg.provider, &mut body, schema);
+    }
+    if cfg.provider == Provider::LlamaServer {
+        // Keep the shared prefix (the role's system prompt) in the slot's KV cache.
+        body["cache_prompt"] = Value::Bool(true);
     }
     body
 }

@@ -8,18 +8,22 @@
 //! - [`ledger`]: the per-call cost and latency ledger and its summaries.
 //! - [`gateway`]: [`Gateway`], which puts them together with retries and error classes.
 //! - [`reask`]: bounded re-asking when a reply cannot be parsed.
+//! - [`structured`]: JSON-schema replies in the form each backend accepts.
+//! - [`engine`]: a local `llama-server` that flexvln starts, supervises and stops.
 //! - [`bench`](mod@bench): `flexvln llm bench`.
 //! - [`mock`]: a loopback OpenAI-compatible server for tests, benches and dry runs.
 
 pub mod bench;
 pub mod cache;
 pub mod config;
+pub mod engine;
 pub mod gateway;
 pub mod ledger;
 pub mod limiter;
 pub mod mock;
 pub mod reask;
 pub mod request;
+pub mod structured;
 pub mod tokens;
 
 pub use config::{ExperimentConfig, LlmConfig, ModelConfig};

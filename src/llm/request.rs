@@ -83,6 +83,9 @@ pub struct ChatRequest {
     pub messages: Vec<Message>,
     /// OpenAI `response_format` (e.g. `{"type": "json_schema", ...}`), passed through.
     pub response_format: Option<Value>,
+    /// The JSON schema the reply must follow, written by the gateway in the form the model's
+    /// `structured` setting names (nothing when it is `off`).
+    pub schema: Option<super::structured::ReplySchema>,
     /// Hash of the prompt template(s) the messages were made from (part of the cache key).
     pub prompt_hash: Option<String>,
     /// Distinguishes repeated samples of one request when temperature > 0.
@@ -101,6 +104,7 @@ impl ChatRequest {
             episode_id: None,
             messages,
             response_format: None,
+            schema: None,
             prompt_hash: None,
             sample_index: 0,
             reask: 0,

@@ -5,6 +5,10 @@
 //!
 //! Every model call goes through the gateway actor; every outcome (success, budget, error)
 //! ends in one [`EpisodeRecord`].
+//!
+//! A role whose model has `structured` on is asked with the `_json` variant of its system
+//! prompt (`planner/output_requirements_json`, `verifier/system_json`, ...) and the role's
+//! reply schema (see [`crate::llm::structured`]); its replies go through the same parsers.
 
 use actix::Addr;
 use rand::SeedableRng;
@@ -222,6 +226,36 @@ impl Runner<'_> {
         self.ctx.config.llm.model_for_role(role).map(str::to_string).ok_or_else(|| Stop::Other(format!("no model for role `{role}`")))
     }
 
+    /// Whether `role`'s model answers in structured-output (JSON schema) mode.
+    fn structured(&self, role: &str) -> bool {
+        let llm = &self.ctx.config.llm;
+        llm.model_for_role(role).and_then(|k| llm.models.get(k)).is_some_and(|m| m.structured.is_on())
+    }
+
+    /// Prompt `name`, or its `_json` variant when `role` answers in structured mode.
+    fn prompt_for(&self, role: &str, name: &str) -> String {
+        if self.structured(role) {
+            format!("{name}_json")
+        } else {
+            name.to_string()
+        }
+    }
+
+    /// The request with the role's reply schema when the role answers in structured mode.
+    fn with_schema(&self, mut req: ChatRequest, schema: impl FnOnce() -> crate::llm::structured::ReplySchema) -> ChatRequest {
+        if self.structured(&req.role) {
+            req.schema = Some(schema());
+        }
+        req
+    }
+
+    /// A request from the system prompt `system` (or its structured variant) and a user text.
+    fn request_from(&self, role: &str, system: &str, user_prompt: &str, user: String) -> Result<ChatRequest, Stop> {
+        let system = self.prompt_for(role, system);
+        let p = &self.ctx.prompts;
+        self.request(role, p.get(&system)?.text.clone(), user, p.hash_of(&[system.as_str(), user_prompt])?)
+    }
+
     fn request(&self, role: &str, system: String, user: String, prompt_hash: String) -> Result<ChatRequest, Stop> {
         let mut req = ChatRequest::new(self.model(role)?, role, vec![Message::system(system), Message::user(user)]).with_episode(self.ep.instr_id.clone());
         req.prompt_hash = Some(prompt_hash);
@@ -279,12 +313,9 @@ impl Runner<'_> {
                     // Orientation-independent input so one answer serves every heading.
                     let north = observation::from_annotations(self.graph, ix, 0.0, objects, None);
                     let p = &self.ctx.prompts;
-                    let req = self.request(
-                        "perception",
-                        p.get("perception/position_system")?.text.clone(),
-                        p.render("perception/position_user", &[("views", &north.views_for_position())])?,
-                        p.hash_of(&["perception/position_system", "perception/position_user"])?,
-                    )?;
+                    let user = p.render("perception/position_user", &[("views", &north.views_for_position())])?;
+                    let req = self.request_from("perception", "perception/position_system", "perception/position_user", user)?;
+                    let req = self.with_schema(req, vlm::position_schema);
                     let pos = self.ask(req, 1, vlm::parse_position).await?;
                     self.ctx.positions.lock().unwrap_or_else(|p| p.into_inner()).insert(key, pos.clone());
                     pos
@@ -328,8 +359,10 @@ impl Runner<'_> {
         let mut guidances: Vec<String> = Vec::new();
         let mut feedback: Option<String> = None;
         let p = &self.ctx.prompts;
-        let system = p.join(&PRINCIPLE)?;
-        let mut planner_names: Vec<&str> = PRINCIPLE.to_vec();
+        // The six parts; structured mode asks for JSON in the output requirements.
+        let principle: Vec<String> = PRINCIPLE.iter().map(|n| if *n == "planner/output_requirements" { self.prompt_for("planner", n) } else { n.to_string() }).collect();
+        let mut planner_names: Vec<&str> = principle.iter().map(String::as_str).collect();
+        let system = p.join(&planner_names)?;
         planner_names.push("planner/user");
         let planner_hash = p.hash_of(&planner_names)?;
         loop {
@@ -345,7 +378,8 @@ impl Runner<'_> {
                 "planner/user",
                 &[("instruction", &self.ep.instruction), ("history", &self.history_text(&moves, &guidances)), ("observation", &obs.text()), ("feedback", &fb)],
             )?;
-            let mut req = self.request("planner", system.clone(), user, planner_hash.clone())?;
+            let req = self.request("planner", system.clone(), user, planner_hash.clone())?;
+            let mut req = self.with_schema(req, || crate::agent::flexvln::planner::schema(cfg.planner.action_space));
             req.sample_index = rec.planner_calls;
             rec.planner_calls += 1;
             let (check, reasks) = (cfg.planner.action_space, cfg.planner.max_reasks);
@@ -369,7 +403,8 @@ impl Runner<'_> {
             // Step 3: the view in the chosen direction, as an image when the source has one.
             if cfg.verifier.enabled {
                 let user = p.render("verifier/user", &[("direction", direction.name()), ("view", &obs.view_text(direction)), ("guidance", &guidance)])?;
-                let mut req = self.request("verifier", p.get("verifier/system")?.text.clone(), user, p.hash_of(&["verifier/system", "verifier/user"])?)?;
+                let req = self.request_from("verifier", "verifier/system", "verifier/user", user)?;
+                let mut req = self.with_schema(req, crate::agent::flexvln::verifier::schema);
                 if cfg.perception.source == PerceptionSource::Vlm {
                     let view = self.vlm_view(cur, heading).await?;
                     if let Some(m) = req.messages.last_mut() {
@@ -443,7 +478,8 @@ impl Runner<'_> {
         let history = if done.is_empty() { "(nothing yet)".to_string() } else { done.iter().map(|m| format!("- {}", m.text)).collect::<Vec<_>>().join("\n") };
         let p = &self.ctx.prompts;
         let user = p.render("arbiter/user", &[("guidance", guidance), ("history", &history), ("options", &arbiter::options(&options))])?;
-        let req = self.request("arbiter", p.get("arbiter/system")?.text.clone(), user, p.hash_of(&["arbiter/system", "arbiter/user"])?)?;
+        let req = self.request_from("arbiter", "arbiter/system", "arbiter/user", user)?;
+        let req = self.with_schema(req, || arbiter::schema(options.len()));
         let i = self.ask(req, self.ctx.config.follower.max_reasks, |s| arbiter::parse(s, &options).map_err(|e| e.to_string())).await?;
         Ok(choices[i])
     }
@@ -455,7 +491,8 @@ impl Runner<'_> {
         }
         let p = &self.ctx.prompts;
         let user = p.render("locator/user", &[("instruction", &self.ep.instruction)])?;
-        let req = self.request("locator", p.get("locator/system")?.text.clone(), user, p.hash_of(&["locator/system", "locator/user"])?)?;
+        let req = self.request_from("locator", "locator/system", "locator/user", user)?;
+        let req = self.with_schema(req, locator::schema);
         let target = self.ask(req, self.ctx.config.locator.max_reasks, |s| locator::parse(s).map_err(|e| e.to_string())).await?;
         let last = rec.trajectory.last().map(|s| s.viewpoint.clone()).unwrap_or_else(|| self.ep.start.clone());
         let here: Vec<_> = self.ctx.objects.objects_at(&self.ep.scan, &last).to_vec();

@@ -65,9 +65,12 @@ pub fn perceive(root: &DataRoot, opts: &PerceiveOptions) -> Result<usize, EvalEr
     let model = config.llm.model_for_role("perception").unwrap_or_default().to_string();
     let images_root = config.perception.images.clone().unwrap_or_default();
     let llm = config.llm.clone();
+    // A spawned engine (e.g. a vision model under llama-server) logs next to the output.
+    let engines = crate::llm::engine::Engines::start(&config.llm, opts.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new(".")))?;
+    let gw_opts = GatewayOptions { engines: engines.clone(), ..Default::default() };
     let lines: Vec<Result<String, String>> = actix::System::new().block_on(async {
         let l = ledger.clone();
-        let factory: GatewayFactory = Arc::new(move || Gateway::build(&llm, cache.clone(), l.clone(), &GatewayOptions::default()));
+        let factory: GatewayFactory = Arc::new(move || Gateway::build(&llm, cache.clone(), l.clone(), &gw_opts));
         let gateway = LlmGatewayActor::start_supervised(factory);
         let work = jobs.iter().flat_map(|(g, ix)| [0u16, 90, 180, 270].map(|b| (g.clone(), *ix, b)));
         futures::stream::iter(work)

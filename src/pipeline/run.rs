@@ -6,7 +6,12 @@
 //! <out>/ledger.jsonl      the gateway's per-call ledger
 //! <out>/submission.json   the official submission file of the dataset
 //! <out>/metrics.json      `flexvln score --json` of the submission (same code)
+//! <out>/engine-<key>.log  the log of each local engine the run started (`spawn = true`)
 //! ```
+//!
+//! Local engines (`spawn = true` models) are started before the first episode and stopped
+//! when the run ends; a crash of one during the run is recovered by its supervisor (see
+//! [`crate::llm::engine`]).
 
 use futures::StreamExt;
 use serde_json::json;
@@ -45,6 +50,8 @@ pub enum EvalError {
     Llm(#[from] crate::llm::LlmError),
     #[error(transparent)]
     Graph(#[from] crate::env::GraphError),
+    #[error(transparent)]
+    Engine(#[from] crate::llm::engine::EngineError),
     #[error("{0}")]
     Embedding(String),
     #[error("{path}: {message}")]
@@ -203,6 +210,8 @@ pub struct EvalSummary {
     pub wall_s: f64,
     /// Restarts of the supervised model actors and the gateway during the run.
     pub model_restarts: u32,
+    /// Crashes of local engines recovered during the run.
+    pub engine_restarts: u32,
 }
 
 /// Total restarts of the model actors and the gateway.
@@ -289,7 +298,7 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         "config_sha256": hex::encode(Sha256::digest(&config_text)),
         "config": config,
         "prompts": prompts.hashes(),
-        "models": config.llm.models.iter().map(|(k, m)| (k.clone(), json!({"model": m.model, "base_url": m.resolved_base_url()}))).collect::<serde_json::Map<_, _>>(),
+        "models": config.llm.models.iter().map(|(k, m)| (k.clone(), m.describe())).collect::<serde_json::Map<_, _>>(),
         "git_revision": git_revision(),
         "dataset": kind.name(),
         "split": config.run.split,
@@ -356,7 +365,9 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     let graphs: Arc<HashMap<_, _>> = Arc::new(scoring.graphs.clone());
     let llm_cfg = config.llm.clone();
     let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-    let gw_opts = GatewayOptions { max_usd: opts.max_usd, in_flight: Some(in_flight.clone()) };
+    // Local engines run for the whole run (and outlive gateway restarts).
+    let engines = crate::llm::engine::Engines::start(&config.llm, &opts.out)?;
+    let gw_opts = GatewayOptions { max_usd: opts.max_usd, in_flight: Some(in_flight.clone()), engines: engines.clone() };
     // Per-episode success as records arrive, for the progress line (same metric code).
     let by_id: HashMap<String, crate::benchmark::Episode> = scoring.episodes.iter().map(|e| (e.instr_id.clone(), e.clone())).collect();
     let success = |rec: &EpisodeRecord| -> Option<bool> {
@@ -438,6 +449,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         tracing::warn!(model_restarts, "model actors were restarted during the run");
     }
     bar.finish_and_clear();
+    let engine_restarts = engines.restarts();
+    drop(engines);
     ledger.flush()?;
     // Submission in split order, metrics by the scorer.
     let mut sorted = previous;
@@ -448,5 +461,5 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     for r in &sorted {
         *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
     }
-    Ok(EvalSummary { out: opts.out.clone(), episodes: sorted.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts })
+    Ok(EvalSummary { out: opts.out.clone(), episodes: sorted.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts, engine_restarts })
 }

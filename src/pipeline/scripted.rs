@@ -7,18 +7,64 @@
 //! - verifier: feasible; arbiter: option A; locator: the instruction's last word;
 //! - position: `a room with the {first object}`.
 //!
+//! A request that carries a reply schema (`response_format` of type `json_schema`, or vLLM's
+//! `guided_json`) gets the same answer as the JSON object of that role's schema
+//! (`{"thought", "plan": {"direction", "guidance": [{"action", "target"}]}}`, `{"feasible",
+//! "reason"}`, `{"answer"}`, `{"target"}`, `{"position"}`).
+//!
 //! It plans nothing well; it exists so that the whole pipeline can be exercised at full
 //! scale with realistic call counts, without a model.
 
-use serde_json::Value;
+use serde_json::{json, Value};
 
 fn message(body: &Value, i: usize) -> String {
     let c = &body["messages"][i]["content"];
     c.as_str().map(str::to_string).unwrap_or_default()
 }
 
+/// Whether the request asks for a reply that follows a JSON schema.
+pub fn wants_json(body: &Value) -> bool {
+    body["response_format"]["type"] == "json_schema" || body.get("guided_json").is_some_and(Value::is_object)
+}
+
 /// The reply to one chat request body.
 pub fn reply(body: &Value) -> String {
+    let text = free_text(body);
+    if wants_json(body) {
+        as_json(&text).to_string()
+    } else {
+        text
+    }
+}
+
+/// A free-text answer rewritten as the JSON object of its role's schema.
+fn as_json(text: &str) -> Value {
+    let after = |label: &str| text.lines().find_map(|l| l.strip_prefix(label)).map(str::trim).unwrap_or("").to_string();
+    if text.contains("Finished!") {
+        return json!({"thought": after("Thought:"), "plan": {"finished": true}});
+    }
+    if text.starts_with("Thought:") {
+        // `Go to the X and stop.` → two steps.
+        let target = after("Guidance:").trim_start_matches("Go to ").trim_end_matches(" and stop.").to_string();
+        return json!({"thought": after("Thought:"), "plan": {"direction": after("Direction:"),
+            "guidance": [{"action": "go to", "target": target}, {"action": "stop", "target": ""}]}});
+    }
+    if text.starts_with("Feasible:") {
+        return json!({"feasible": after("Feasible:") == "Yes", "reason": after("Reason:")});
+    }
+    if let Some(t) = text.strip_prefix("Target: ") {
+        return json!({"target": t});
+    }
+    if let Some(p) = text.strip_prefix("Position: ") {
+        return json!({"position": p});
+    }
+    if text.len() == 1 {
+        return json!({"answer": text});
+    }
+    json!({"error": text})
+}
+
+fn free_text(body: &Value) -> String {
     let system = message(body, 0);
     let user = message(body, 1);
     if system.contains("candidate actions") {

@@ -66,6 +66,12 @@ pub fn parse_descriptions(reply: &str) -> Result<[String; 4], String> {
 
 /// Parse `Position: <kind of place>` (the position prompts of both perception sources).
 pub fn parse_position(s: &str) -> Result<String, String> {
+    if let Some(obj) = crate::llm::structured::json_object(s) {
+        let m = obj?;
+        crate::llm::structured::only_fields(&m, &["position"])?;
+        let p = crate::llm::structured::field_str(&m, "position")?.trim().trim_end_matches('.').trim();
+        return if p.is_empty() { Err("`position` is empty".into()) } else { Ok(p.to_string()) };
+    }
     for line in s.lines() {
         let l = line.trim().trim_matches('*').trim();
         if l.len() > 8 && l[..8].eq_ignore_ascii_case("position") {
@@ -76,6 +82,12 @@ pub fn parse_position(s: &str) -> Result<String, String> {
         }
     }
     Err("expected `Position: <kind of place>`".into())
+}
+
+/// The reply schema of the position question in structured-output mode: `{"position": "..."}`.
+pub fn position_schema() -> crate::llm::structured::ReplySchema {
+    use crate::llm::structured;
+    structured::ReplySchema::new("position", structured::object(&[("position", structured::string(40))]))
 }
 
 /// Everything one perception needs.

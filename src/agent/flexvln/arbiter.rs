@@ -1,7 +1,16 @@
 //! Step 4, when the followers disagree: a multiple-choice question over the candidate moves
-//! (trajectory description #2), answered with one letter.
+//! (trajectory description #2), answered with one letter; in structured-output mode with the
+//! JSON object of [`schema`], `{"answer": "B"}`, whose enum holds only the options' letters.
 
 use super::describe::{letter, MoveText};
+use crate::llm::structured::{self, ReplySchema};
+
+/// The reply schema for `n` options: one of their letters.
+pub fn schema(n: usize) -> ReplySchema {
+    let letters: Vec<String> = (0..n.max(1)).map(|i| letter(i).to_string()).collect();
+    let refs: Vec<&str> = letters.iter().map(String::as_str).collect();
+    ReplySchema::new("choice", structured::object(&[("answer", structured::one_of(&refs))]))
+}
 
 /// The options block: `(A) Turn left to the sofa, facing toward a living room.` per line.
 pub fn options(candidates: &[MoveText]) -> String {
@@ -22,6 +31,17 @@ pub fn parse(reply: &str, candidates: &[MoveText]) -> Result<usize, ChoiceError>
     let err = || ChoiceError { last: letter(n.saturating_sub(1)), reply: reply.chars().take(200).collect() };
     if n == 0 {
         return Err(err());
+    }
+    if let Some(obj) = structured::json_object(reply) {
+        // Exactly {"answer": "<letter>"}, the letter one of the options'.
+        let answer = obj
+            .ok()
+            .filter(|m| structured::only_fields(m, &["answer"]).is_ok())
+            .and_then(|m| m.get("answer").and_then(|a| a.as_str()).map(|a| a.trim().to_ascii_uppercase()));
+        return match answer.as_deref().map(str::as_bytes) {
+            Some(&[c]) if c.is_ascii_uppercase() && usize::from(c - b'A') < n => Ok(usize::from(c - b'A')),
+            _ => Err(err()),
+        };
     }
     let t = reply.trim();
     let stripped = t

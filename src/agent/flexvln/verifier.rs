@@ -1,8 +1,15 @@
 //! Step 3: the feasibility verdict. The reply is `Feasible: Yes|No` and `Reason: …`
-//! (labels case-insensitive, Markdown bold allowed; a JSON object `{"feasible": bool,
-//! "reason": str}` is accepted too, for structured-output mode).
+//! (labels case-insensitive, Markdown bold allowed), or in structured-output mode the JSON
+//! object of [`schema`], `{"feasible": bool, "reason": str}`.
 
 use serde::Serialize;
+
+use crate::llm::structured::{self, ReplySchema};
+
+/// The reply schema of structured mode.
+pub fn schema() -> ReplySchema {
+    ReplySchema::new("verdict", structured::object(&[("feasible", serde_json::json!({"type": "boolean"})), ("reason", structured::string(160))]))
+}
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Verdict {
@@ -15,11 +22,18 @@ pub struct Verdict {
 pub struct VerdictError(pub String);
 
 pub fn parse(reply: &str) -> Result<Verdict, VerdictError> {
-    if let Ok(v) = serde_json::from_str::<serde_json::Value>(reply.trim()) {
-        if let Some(f) = v.get("feasible").and_then(|f| f.as_bool()) {
-            let reason = v.get("reason").and_then(|r| r.as_str()).unwrap_or("").to_string();
-            return Ok(Verdict { feasible: f, reason });
-        }
+    if let Some(obj) = structured::json_object(reply) {
+        let m = obj.map_err(VerdictError)?;
+        structured::only_fields(&m, &["feasible", "reason"]).map_err(VerdictError)?;
+        let feasible = match m.get("feasible") {
+            Some(serde_json::Value::Bool(b)) => *b,
+            other => return Err(VerdictError(format!("`feasible` must be true or false, found {}", other.map(|v| v.to_string()).unwrap_or_else(|| "nothing".into())))),
+        };
+        let reason = match m.get("reason") {
+            None => String::new(),
+            Some(_) => structured::field_str(&m, "reason").map_err(VerdictError)?.trim().to_string(),
+        };
+        return Ok(Verdict { feasible, reason });
     }
     let mut feasible = None;
     let mut reason = String::new();
