@@ -13,4 +13,7 @@ fi
 bash scripts/setup_models.sh
 export ORT_DYLIB_PATH="${FLEXVLN_MODELS:-$PWD/models}/onnxruntime/libonnxruntime.so.1.31.1"
 
+# The local engine (llama-server, built once per machine) and SmolLM2 (tests/engine.rs).
+bash scripts/setup_llm.sh >/dev/null
+
 cargo test --locked

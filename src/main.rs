@@ -189,8 +189,9 @@ struct MockArgs {
     /// Reply with this content instead of echoing the last user message
     #[arg(long)]
     reply: Option<String>,
-    /// Answer the FlexVLN pipeline's prompts with rule-based replies in their formats
-    /// (dry runs and benchmarks of `flexvln eval` without a model)
+    /// Answer the FlexVLN pipeline's prompts with rule-based replies in their formats, as JSON
+    /// when a request carries a reply schema (dry runs and benchmarks of `flexvln eval`
+    /// without a model)
     #[arg(long, conflicts_with = "reply")]
     flexvln: bool,
 }
@@ -561,7 +562,14 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
         }
         println!("LLM: {} calls ({} cache hits), {} tokens, ${:.4}, {:.1} s inference", t.calls, t.cache_hits, t.total_tokens(), t.cost_usd, t.inference_s);
         let n = s.episodes.max(1) as f64;
-        println!("per episode: {:.1} LLM calls, {:.0} tokens, {:.1} s wall", t.calls as f64 / n, t.total_tokens() as f64 / n, s.wall_s / n);
+        println!(
+            "per episode: {:.1} LLM calls, {:.0} tokens, {:.1} s each ({:.1} s of run time per episode with {} in flight)",
+            t.calls as f64 / n,
+            t.total_tokens() as f64 / n,
+            s.mean_episode_s,
+            s.wall_s / n,
+            s.concurrency
+        );
         if t.cost_usd == 0.0 && t.calls > t.cache_hits {
             println!("cost: $0 (no prices are configured for these models: a local engine costs only its machine time)");
         }

@@ -152,6 +152,9 @@ pub struct EpisodeRecord {
     pub tokens: u64,
     #[serde(default)]
     pub cost_usd: f64,
+    /// Seconds from the episode's start to its record (waits for shared models included).
+    #[serde(default)]
+    pub elapsed_s: f64,
 }
 
 impl EpisodeRecord {
@@ -172,6 +175,7 @@ impl EpisodeRecord {
             llm_calls: 0,
             tokens: 0,
             cost_usd: 0.0,
+            elapsed_s: 0.0,
         }
     }
 

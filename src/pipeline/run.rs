@@ -212,6 +212,10 @@ pub struct EvalSummary {
     pub model_restarts: u32,
     /// Crashes of local engines recovered during the run.
     pub engine_restarts: u32,
+    /// Mean seconds per episode of the episodes run now (from start to record).
+    pub mean_episode_s: f64,
+    /// Episodes that were in flight at once.
+    pub concurrency: usize,
 }
 
 /// Total restarts of the model actors and the gateway.
@@ -399,7 +403,11 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
                         return None;
                     }
                     let fallback = ep.instr_id.clone();
-                    Some(EpisodeActor::run(ctx, ep).await.map_err(|_| fallback))
+                    let started = std::time::Instant::now();
+                    Some(EpisodeActor::run(ctx, ep).await.map(|mut rec| {
+                        rec.elapsed_s = started.elapsed().as_secs_f64();
+                        rec
+                    }).map_err(|_| fallback))
                 }
             })
             .buffer_unordered(concurrency);
@@ -450,6 +458,7 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     }
     bar.finish_and_clear();
     let engine_restarts = engines.restarts();
+    let mean_episode_s = records.iter().map(|r| r.elapsed_s).sum::<f64>() / records.len().max(1) as f64;
     drop(engines);
     ledger.flush()?;
     // Submission in split order, metrics by the scorer.
@@ -461,5 +470,5 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     for r in &sorted {
         *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
     }
-    Ok(EvalSummary { out: opts.out.clone(), episodes: sorted.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts, engine_restarts })
+    Ok(EvalSummary { out: opts.out.clone(), episodes: sorted.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts, engine_restarts, mean_episode_s, concurrency })
 }
