@@ -30,12 +30,11 @@ fn smollm2(test: &str) -> Option<ModelConfig> {
     m.model_path = Some(PathBuf::from(GGUF));
     m.structured = StructuredMode::JsonSchema;
     m.tokenizer = flexvln::llm::config::Tokenizer::Estimate;
-    m.max_tokens = 16;
-    m.timeout_s = 60.0;
+    m.max_tokens = 8;
+    m.timeout_s = 120.0;
     m.max_in_flight = 4;
     m.engine.parallel = 4;
     m.engine.ctx_size = 4096;
-    m.engine.threads = Some(2);
     m.engine.startup_timeout_s = 60.0;
     let missing: Vec<String> = [
         flexvln::llm::engine::find_binary("smol", &m.engine).err().map(|e| e.to_string()),
@@ -126,9 +125,9 @@ fn a_killed_engine_is_restarted_and_the_calls_in_flight_are_retried_to_success()
         )
         .unwrap()
     });
-    // Four calls with prompts long enough (a few hundred tokens each, on 2 cores) that they
-    // are still being processed when the engine dies.
-    let filler = "The hallway leads past a staircase, a closet and two bedrooms to the kitchen. ".repeat(20);
+    // Four calls with prompts long enough (about 200 tokens each, a few seconds on 2 cores)
+    // that they are still being processed when the engine dies.
+    let filler = "The hallway leads past a staircase, a closet and two bedrooms to the kitchen. ".repeat(10);
     let calls: Vec<_> = (0..4)
         .map(|i| {
             let gw = gw.clone();
@@ -205,9 +204,17 @@ fn llama_server_constrains_replies_to_each_roles_schema() {
         .unwrap();
         let user = "Instruction: Go to the kitchen and pick up the red cup on the counter.\n\nNavigation History:\n(none)\n\nCurrent Observation:\n\
             Height off ground is 1.2 meters. Front: Objects in 3m: table, chair. Right: Objects in 3m: door. Back: Objects in 3m: sofa. Left: Objects in 3m: counter, sink.";
+        // The four roles at once (the engine's slots decode them together).
+        let options = "(A) Go forward to the table, facing toward a kitchen.\n(B) Turn left to the sink, facing toward a kitchen.\n(C) Stop here.";
+        let arbiter_user = format!("Guidance: Go to the sink.\n\nDone so far for this guidance:\n(nothing yet)\n\nOptions:\n{options}\n\nAnswer with one letter.");
+        let (plan, verdict, choice, target) = futures::join!(
+            ask(&gw, "planner", &planner_system, user, planner::schema(true), 160),
+            ask(&gw, "verifier", &p.get("verifier/system_json").unwrap().text, "The agent faces Left. What it sees in that direction: a counter and a sink.\n\nGuidance: Go to the counter.\n\nCan the agent carry out this guidance from here?", verifier::schema(), 48),
+            ask(&gw, "arbiter", &p.get("arbiter/system_json").unwrap().text, &arbiter_user, arbiter::schema(3), 8),
+            ask(&gw, "locator", &p.get("locator/system_json").unwrap().text, "Instruction: Go to the kitchen and pick up the red cup on the counter.", locator::schema(), 24),
+        );
         // The grammar forces the shape; the parser accepts it or names a target that smuggled
         // in a clause from outside the action space (it cannot be the action itself).
-        let plan = ask(&gw, "planner", &planner_system, user, planner::schema(true), 160).await;
         let v: serde_json::Value = serde_json::from_str(&plan).unwrap_or_else(|e| panic!("not JSON ({e}): {plan}"));
         if let Some(steps) = v["plan"]["guidance"].as_array() {
             assert!((1..=planner::MAX_STEPS).contains(&steps.len()), "{plan}");
@@ -221,13 +228,9 @@ fn llama_server_constrains_replies_to_each_roles_schema() {
             Ok(PlannerOutput::Finished { .. }) | Err(PlanError::OutsideActionSpace { .. }) => {}
             Err(e) => panic!("{e}: {plan}"),
         }
-        let verdict = ask(&gw, "verifier", &p.get("verifier/system_json").unwrap().text, "The agent faces Left. What it sees in that direction: a counter and a sink.\n\nGuidance: Go to the counter.\n\nCan the agent carry out this guidance from here?", verifier::schema(), 48).await;
         verifier::parse(&verdict).unwrap_or_else(|e| panic!("{e}: {verdict}"));
-        let options = "(A) Go forward to the table, facing toward a kitchen.\n(B) Turn left to the sink, facing toward a kitchen.\n(C) Stop here.";
-        let choice = ask(&gw, "arbiter", &p.get("arbiter/system_json").unwrap().text, &format!("Guidance: Go to the sink.\n\nDone so far for this guidance:\n(nothing yet)\n\nOptions:\n{options}\n\nAnswer with one letter."), arbiter::schema(3), 8).await;
         let v: serde_json::Value = serde_json::from_str(&choice).unwrap();
         assert!(["A", "B", "C"].contains(&v["answer"].as_str().unwrap()), "{choice}");
-        let target = ask(&gw, "locator", &p.get("locator/system_json").unwrap().text, "Instruction: Go to the kitchen and pick up the red cup on the counter.", locator::schema(), 24).await;
         locator::parse(&target).unwrap_or_else(|e| panic!("{e}: {target}"));
     });
 }

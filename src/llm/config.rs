@@ -28,7 +28,7 @@
 //! [llm.models.local.engine]         # optional tuning of the spawned engine (crate::llm::engine)
 //! parallel = 2                      # server slots (keep max_in_flight equal)
 //! ctx_size = 8192                   # KV cache, shared by the slots
-//! threads = 2                       # default: the CPUs available
+//! threads = 1                       # default: one fewer than the CPUs available
 //!
 //! [llm.roles]                       # optional: role -> model key
 //! planner = "planner"

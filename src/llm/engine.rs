@@ -23,11 +23,12 @@
 //! directory for `flexvln eval`); its last lines are quoted in start-up errors.
 //!
 //! Why these defaults, on a small CPU machine: `--parallel 2` lets two calls share each
-//! forward pass (llama.cpp batches the slots' tokens), which raises throughput over one slot
-//! at the same per-token cost for a small model; `--ctx-size 8192` gives each slot 4,096
-//! tokens, more than the largest planner prompt plus its reply; prompt caching
-//! (`cache_prompt: true` in every request, the server's default) keeps the shared system
-//! prompt of each role in a slot's KV cache, so a call pays only for its new tokens.
+//! forward pass (llama.cpp batches the slots' tokens): four calls took 34 s instead of 40 s
+//! with one slot on 2 busy cores; `--ctx-size 8192` gives each slot 4,096 tokens, more than
+//! the largest planner prompt plus its reply; `--threads` is one fewer than the CPUs (see
+//! [`default_threads`]); prompt caching (`cache_prompt: true` in every request, and the
+//! server's host-memory prompt cache) keeps the shared system prompt of each role, so a call
+//! pays mostly for its new tokens.
 
 use serde::{Deserialize, Serialize};
 use std::io::{Read, Write};
@@ -53,7 +54,7 @@ pub struct EngineConfig {
     /// KV-cache size in tokens, shared by the slots.
     #[serde(default = "d_ctx")]
     pub ctx_size: u32,
-    /// CPU threads (default: the CPUs available to this process).
+    /// CPU threads (default: one fewer than the CPUs available, see [`default_threads`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub threads: Option<u32>,
     /// More command-line arguments, passed as they are.
@@ -221,6 +222,14 @@ pub fn resolve_model_path(p: &Path) -> PathBuf {
     }
 }
 
+/// One thread fewer than the CPUs available (at least one). The engine's threads wait for
+/// each other at every layer, so a thread descheduled by other work on the machine stalls all
+/// of them: on 2 busy cores, 2 threads decoded SmolLM2 at 0.5–10 tokens/s where 1 thread did
+/// 13–18. The spare CPU also serves flexvln itself (followers, embeddings, the gateway).
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).saturating_sub(1).max(1)
+}
+
 /// A port nobody listens on now (the engine binds it a moment later).
 fn free_port() -> std::io::Result<u16> {
     Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
@@ -266,7 +275,7 @@ impl LocalEngine {
                 hint: format!(" (or fix llm.models.{key}.model_path; relative paths are under $FLEXVLN_MODELS, default models/)"),
             });
         }
-        let threads = cfg.engine.threads.map(|t| t as usize).unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2));
+        let threads = cfg.engine.threads.map(|t| t as usize).unwrap_or_else(default_threads);
         let mut args: Vec<String> = vec![
             "--model".into(),
             model_path.display().to_string(),

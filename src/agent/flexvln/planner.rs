@@ -67,7 +67,7 @@ pub enum PlanError {
 
 /// The longest `thought` and step `target` the schema allows, in characters (bounds how long
 /// a small model can ramble inside a string).
-pub const MAX_THOUGHT: usize = 240;
+pub const MAX_THOUGHT: usize = 160;
 pub const MAX_TARGET: usize = 60;
 /// Steps in one structured guidance (the prompt asks for two or three clauses at most).
 pub const MAX_STEPS: usize = 3;

@@ -8,7 +8,7 @@ use crate::llm::structured::{self, ReplySchema};
 
 /// The reply schema of structured mode.
 pub fn schema() -> ReplySchema {
-    ReplySchema::new("verdict", structured::object(&[("feasible", serde_json::json!({"type": "boolean"})), ("reason", structured::string(160))]))
+    ReplySchema::new("verdict", structured::object(&[("feasible", serde_json::json!({"type": "boolean"})), ("reason", structured::string(100))]))
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
