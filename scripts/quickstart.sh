@@ -4,16 +4,16 @@
 # (scripts/setup_models.sh), llama.cpp's llama-server and SmolLM2-135M-Instruct
 # (scripts/setup_llm.sh), and the REVERIE data (checked, fetched if missing). Then runs the
 # whole FlexVLN pipeline (perception, planner, verifier, follower ensemble with arbitration,
-# locator) on the first 10 episodes of REVERIE val_unseen's 100-episode ablation split with the
+# locator) on the first 5 episodes of REVERIE val_unseen's 100-episode ablation split with the
 # local engine, and prints metrics, LLM calls, tokens, cost and time, and the report's path.
 #
-#   FLEXVLN_QUICKSTART_EPISODES=N   run N episodes instead of 10
+#   FLEXVLN_QUICKSTART_EPISODES=N   run N episodes instead of 5
 #   FLEXVLN_QUICKSTART_CONFIG=FILE  another experiment file (e.g. configs/reverie_val_unseen_gpt4o.toml)
 #   FLEXVLN_OUT=DIR                 the run directory (default runs/quickstart-<time>)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-episodes="${FLEXVLN_QUICKSTART_EPISODES:-10}"
+episodes="${FLEXVLN_QUICKSTART_EPISODES:-5}"
 config="${FLEXVLN_QUICKSTART_CONFIG:-configs/reverie_local_smollm2.toml}"
 export RUST_LOG="${RUST_LOG:-warn}"
 

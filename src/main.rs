@@ -472,7 +472,9 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
             }
         }
         anyhow::Ok(flexvln::llm::bench::run(&addr, &ledger, &opts).await)
-    })?;
+    });
+    engines.stop();
+    let report = report?;
     ledger.flush()?;
     if args.json {
         let v = serde_json::json!({

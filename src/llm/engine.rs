@@ -633,6 +633,13 @@ impl Engines {
         self.0.is_empty()
     }
 
+    /// Stop every engine now, whoever else still holds it (a gateway on another thread).
+    pub fn stop(&self) {
+        for e in self.0.values() {
+            e.stop();
+        }
+    }
+
     /// Restarts of all engines together.
     pub fn restarts(&self) -> u32 {
         self.0.values().map(|e| e.restarts()).sum()

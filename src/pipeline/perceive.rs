@@ -100,6 +100,7 @@ pub fn perceive(root: &DataRoot, opts: &PerceiveOptions) -> Result<usize, EvalEr
             .collect()
             .await
     });
+    engines.stop();
     ledger.flush()?;
     let mut text = String::new();
     let mut written = 0;

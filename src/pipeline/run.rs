@@ -458,8 +458,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     }
     bar.finish_and_clear();
     let engine_restarts = engines.restarts();
+    engines.stop();
     let mean_episode_s = records.iter().map(|r| r.elapsed_s).sum::<f64>() / records.len().max(1) as f64;
-    drop(engines);
     ledger.flush()?;
     // Submission in split order, metrics by the scorer.
     let mut sorted = previous;
