@@ -7,6 +7,8 @@
 //! - [`gateway`]: [`gateway::LlmGatewayActor`], the LLM gateway and rate limiter.
 //! - [`episode`]: [`episode::EpisodeActor`], one per episode.
 //! - [`models`]: the perception, planner, verifier, follower, ensemble and locator actors.
+//! - [`followers`]: trained ONNX followers on a SyncArbiter, remote (HTTP) followers, and
+//!   [`followers::FollowerHandle`], which the ensemble asks whatever the kind.
 //!
 //! Rules every actor here follows (actix 0.13): a panic never reaches actix (handlers catch
 //! it and stop the actor, so its `Supervisor` restarts it), `restarting()` resets the reused
@@ -14,5 +16,6 @@
 //! `do_send`.
 
 pub mod episode;
+pub mod followers;
 pub mod gateway;
 pub mod models;

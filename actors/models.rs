@@ -176,6 +176,8 @@ impl Supervised for FollowerActor {
 #[derive(Message, Clone)]
 #[rtype(result = "Result<Proposal, ModelError>")]
 pub struct Follow {
+    /// The episode's id (remote followers keep one session per episode).
+    pub episode: String,
     pub scan: String,
     pub current: NodeIx,
     pub heading: f64,
@@ -192,8 +194,8 @@ impl Handler<Follow> for FollowerActor {
         match std::panic::catch_unwind(AssertUnwindSafe(|| {
             let g = graphs.get(&m.scan).ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
             let objects_at = |n: NodeIx| objects.visible_names(&m.scan, g.id(n));
-            let input = FollowerInput { graph: g, current: m.current, heading: m.heading, guidance: &m.guidance, moves: m.moves, visited: &m.visited, objects_at: &objects_at };
-            Ok(model.propose(&input))
+            let input = FollowerInput { scan: &m.scan, graph: g, current: m.current, heading: m.heading, guidance: &m.guidance, moves: m.moves, visited: &m.visited, objects_at: &objects_at };
+            model.propose(&input).map_err(ModelError::Failed)
         })) {
             Ok(r) => r,
             Err(_) => {
@@ -209,12 +211,12 @@ supervised_basics!(FollowerActor, "follower");
 // ---------------------------------------------------------------------------------------
 
 pub struct EnsembleActor {
-    followers: Vec<Addr<FollowerActor>>,
+    followers: Vec<crate::actors::followers::FollowerHandle>,
     restarts: u32,
 }
 
 impl EnsembleActor {
-    pub fn start_supervised(followers: Vec<Addr<FollowerActor>>) -> Addr<EnsembleActor> {
+    pub fn start_supervised(followers: Vec<crate::actors::followers::FollowerHandle>) -> Addr<EnsembleActor> {
         Supervisor::start(move |_| EnsembleActor { followers, restarts: 0 })
     }
 }
@@ -241,7 +243,8 @@ pub struct Propose(pub Follow);
 /// Failures that are the request's own (`Failed`, `Llm`) are returned at once.
 pub async fn ask_actor<A, M, T>(addr: &Addr<A>, make: impl Fn() -> M) -> Result<T, ModelError>
 where
-    A: Actor<Context = Context<A>> + Handler<M>,
+    A: Actor + Handler<M>,
+    A::Context: actix::dev::ToEnvelope<A, M>,
     M: Message<Result = Result<T, ModelError>> + Send + 'static,
     T: Send + 'static,
 {
@@ -263,9 +266,18 @@ impl Handler<Propose> for EnsembleActor {
     fn handle(&mut self, m: Propose, _: &mut Self::Context) -> Self::Result {
         let followers = self.followers.clone();
         Box::pin(async move {
-            let asks = followers.iter().map(|f| ask_actor(f, || m.0.clone()));
+            let asks = followers.iter().map(|f| f.follow(&m.0));
             futures::future::join_all(asks).await.into_iter().collect()
         })
+    }
+}
+
+impl Handler<crate::actors::followers::EndEpisode> for EnsembleActor {
+    type Result = ();
+    fn handle(&mut self, m: crate::actors::followers::EndEpisode, _: &mut Self::Context) {
+        for f in &self.followers {
+            f.end_episode(&m.episode);
+        }
     }
 }
 

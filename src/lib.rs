@@ -14,11 +14,13 @@
 //!   descriptions, strict parsers of the models' answers).
 //! - [`llm`]: the LLM gateway every model call goes through (rate limits, retries, cache,
 //!   cost ledger) and a loopback OpenAI-compatible mock server.
+//! - [`follower`]: the trained instruction followers (features shared by training and
+//!   inference, ONNX models, training roll-outs, the HTTP protocol for external models).
 //! - [`models`]: local models run with ort (the Object Locator's text embeddings).
 //! - [`perception`]: turning MP3D skybox images into the agent's four views.
 //! - [`prompts`]: prompt files, loaded, hashed and filled in.
-//! - [`actors`]: the supervised actix actors (pulled in from `actors/`): for now the
-//!   LLM gateway actor.
+//! - [`actors`]: the supervised actix actors (pulled in from `actors/`): the LLM gateway,
+//!   the episodes and every model (perception, planner, verifier, followers, locator).
 //!
 //! Environment, agent and benchmark are kept apart as in habitat-lab: an agent never reads
 //! the ground truth except through the oracle baseline, and metrics never run an agent.
@@ -28,6 +30,7 @@ pub mod benchmark;
 pub mod data;
 pub mod datadir;
 pub mod env;
+pub mod follower;
 pub mod llm;
 pub mod models;
 pub mod perception;

@@ -51,6 +51,11 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Trained followers: write training rows (`dataset`), check a model alone (`validate`)
+    Follower {
+        #[command(subcommand)]
+        cmd: flexvln::follower::cli::FollowerCommand,
+    },
     /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
     Llm {
         #[command(subcommand)]
@@ -272,6 +277,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
     tracing::debug!(root = %root.path().display(), source = %root.source(), "data root");
     match cli.command {
         Command::Data { cmd } => Ok(flexvln::data::cli::run(cmd, &root)?),
+        Command::Follower { cmd } => {
+            flexvln::follower::cli::run(cmd, &root)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Score(args) => score(&root, args),
         Command::Baseline(args) => run_baseline(&root, args),
         Command::Episodes(args) => episodes(&root, args),

@@ -179,17 +179,17 @@ fn followers_propose_and_the_ensemble_agrees_or_asks_the_arbiter() {
     let mut followers = KeywordFollower::presets();
     // A clear guidance: everyone turns right to the lamp (b), then stops there.
     let visited = [ix("a")];
-    let input = FollowerInput { graph: &g, current: ix("a"), heading: 0.0, guidance: "Turn right to the lamp and stop", moves: 0, visited: &visited, objects_at: &objects };
-    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input)).collect();
+    let input = FollowerInput { scan: "toy", graph: &g, current: ix("a"), heading: 0.0, guidance: "Turn right to the lamp and stop", moves: 0, visited: &visited, objects_at: &objects };
+    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input).unwrap()).collect();
     assert_eq!(decide(&props), Decision::Agreed(Choice::Move(ix("b"))));
     let visited = [ix("a"), ix("b")];
-    let input = FollowerInput { graph: &g, current: ix("b"), heading: std::f64::consts::FRAC_PI_2, guidance: "Turn right to the lamp and stop", moves: 1, visited: &visited, objects_at: &objects };
-    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input)).collect();
+    let input = FollowerInput { scan: "toy", graph: &g, current: ix("b"), heading: std::f64::consts::FRAC_PI_2, guidance: "Turn right to the lamp and stop", moves: 1, visited: &visited, objects_at: &objects };
+    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input).unwrap()).collect();
     assert_eq!(decide(&props), Decision::Agreed(Choice::Stop));
     // An ambiguous one: "go to" favours going straight (c), the sofa is to the right (b).
     let visited = [ix("a")];
-    let input = FollowerInput { graph: &g, current: ix("a"), heading: 0.6, guidance: "Go to the sofa", moves: 0, visited: &visited, objects_at: &objects };
-    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input)).collect();
+    let input = FollowerInput { scan: "toy", graph: &g, current: ix("a"), heading: 0.6, guidance: "Go to the sofa", moves: 0, visited: &visited, objects_at: &objects };
+    let props: Vec<Proposal> = followers.iter_mut().map(|f| f.propose(&input).unwrap()).collect();
     match decide(&props) {
         Decision::Arbitrate(choices) => {
             assert!(choices.contains(&Choice::Move(ix("b"))) && choices.contains(&Choice::Move(ix("c"))), "{choices:?}");

@@ -272,8 +272,8 @@ async fn each_model_actor_is_restarted_after_a_crash() {
     let preset = KeywordFollower::presets().remove(0);
     let factory: FollowerFactory = Arc::new(move || Box::new(preset.clone()) as Box<dyn Follower>);
     let follower = FollowerActor::start_supervised(factory, graphs.clone(), objects.clone());
-    let ensemble = EnsembleActor::start_supervised(vec![follower.clone()]);
-    let step = Follow { scan: "toy".into(), current: a, heading: 0.0, guidance: "Turn right and stop".into(), moves: 0, visited: vec![a] };
+    let ensemble = EnsembleActor::start_supervised(vec![flexvln::actors::followers::FollowerHandle::Local(follower.clone())]);
+    let step = Follow { episode: "e1".into(), scan: "toy".into(), current: a, heading: 0.0, guidance: "Turn right and stop".into(), moves: 0, visited: vec![a] };
     follower.send(InjectPanic).await.unwrap();
     ensemble.send(InjectPanic).await.unwrap();
     let proposals = ensemble.send(Propose(step.clone())).await.unwrap().unwrap();
@@ -354,7 +354,8 @@ fn the_vlm_source_renders_views_talks_twice_and_feeds_planner_verifier_and_perce
     let (data, images) = toy_vlm_root(dir.path());
     let server = MockServer::spawn(MockConfig { responder: Responder::from_fn(vlm_polite), ..Default::default() }).unwrap();
     let extra = format!(
-        "[perception]\nsource = \"vlm\"\nimages = \"{}\"\nimage_size = 64\n[locator]\nranker = \"none\"\n",
+        "[perception]\nsource = \"vlm\"\nimages = \"{}\"\nimage_size = 64\n[locator]\nranker = \"none\"\n\
+         [follower]\nmodels = [\"builtin:keyword-direction\", \"builtin:keyword-objects\", \"builtin:keyword-map\"]\n",
         images.display()
     );
     let config = write_config(dir.path(), &server.base_url(), &extra).to_string_lossy().into_owned();

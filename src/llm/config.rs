@@ -50,7 +50,7 @@ pub enum ConfigError {
     Field { path: PathBuf, field: String, expected: String },
 }
 
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, Default)]
 #[serde(deny_unknown_fields)]
 pub struct LlmConfig {
     #[serde(default)]
@@ -235,6 +235,8 @@ impl Default for CacheConfig {
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
+    /// Optional only for follower-only runs (`run.mode = "follower"`), which call no LLM.
+    #[serde(default)]
     pub llm: LlmConfig,
     #[serde(default)]
     pub run: crate::pipeline::config::RunConfig,
@@ -286,12 +288,39 @@ impl ExperimentConfig {
         if self.follower.max_moves == 0 {
             return Err(bad("follower.max_moves", "at least 1".into()));
         }
+        self.validate_followers(path)
+    }
+
+    fn validate_followers(&self, path: &Path) -> Result<(), ConfigError> {
+        use crate::pipeline::config::{EnsembleMode, InstructionSource, RunMode};
+        let bad = |field: &str, expected: String| ConfigError::Field { path: path.to_path_buf(), field: field.to_string(), expected };
+        if self.follower.models.is_empty() {
+            return Err(bad("follower.models", "at least one follower (`builtin:<name>`, `onnx:<dir>` or `http://host:port`)".into()));
+        }
+        if self.follower.workers == 0 {
+            return Err(bad("follower.workers", "at least 1 ONNX Runtime session per model".into()));
+        }
+        if self.follower.queue == 0 {
+            return Err(bad("follower.queue", "at least 1 waiting step per model".into()));
+        }
+        if self.follower.http_timeout_s == 0 {
+            return Err(bad("follower.http_timeout_s", "a positive number of seconds".into()));
+        }
+        if self.run.mode == RunMode::Follower && self.follower.ensemble == EnsembleMode::Arbiter {
+            return Err(bad("follower.ensemble", "\"summed\" in a follower-only run (run.mode = \"follower\" calls no LLM, so there is no arbiter)".into()));
+        }
+        if self.run.instructions == InstructionSource::Fine && self.run.dataset != crate::pipeline::config::DatasetName::Reverie {
+            return Err(bad("run.instructions", "\"default\" unless run.dataset = \"reverie\" (only REVERIE has instructions_l)".into()));
+        }
         Ok(())
     }
 
     /// The roles this experiment calls an LLM for.
     pub fn roles_needed(&self) -> Vec<&'static str> {
-        use crate::pipeline::config::{EnsembleMode, PositionMode, Ranker};
+        use crate::pipeline::config::{EnsembleMode, PositionMode, Ranker, RunMode};
+        if self.run.mode == RunMode::Follower {
+            return Vec::new();
+        }
         let mut r = vec!["planner"];
         if self.verifier.enabled {
             r.push("verifier");

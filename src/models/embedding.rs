@@ -99,7 +99,7 @@ pub fn default_ort_lib() -> PathBuf {
 static ORT_ENV: Mutex<Option<ort::environment::Environment>> = Mutex::new(None);
 
 /// Loads ONNX Runtime (once per process) and returns its environment.
-fn ort_environment(lib: Option<&Path>) -> Result<ort::environment::Environment, EmbeddingError> {
+pub(crate) fn ort_environment(lib: Option<&Path>) -> Result<ort::environment::Environment, EmbeddingError> {
     let mut env = ORT_ENV.lock().unwrap_or_else(|e| e.into_inner());
     if let Some(env) = env.as_ref() {
         return Ok(env.clone());

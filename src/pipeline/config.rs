@@ -9,6 +9,8 @@
 //! max_steps = 30              # global cap on moves per episode
 //! seed = 0
 //! subset = "all"             # all | ablation100 (10 scenes x 10 episodes, seeded by `seed`)
+//! mode = "flexvln"            # flexvln: the pipeline; follower: the followers alone, no LLM ("IF only")
+//! instructions = "default"    # default: the dataset's; fine: REVERIE instructions_l (R2R-style)
 //!
 //! [perception]
 //! source = "annotations"      # annotations: REVERIE BBoxes.json objects (an oracle detector); precomputed: `file`
@@ -28,7 +30,10 @@
 //! enabled = true
 //!
 //! [follower]
-//! kind = "builtin"
+//! models = ["builtin:xmodal", "builtin:history", "builtin:topo"]   # builtin:<name> | onnx:<dir> | http://host:port
+//! workers = 1                 # ONNX Runtime sessions (threads) per ONNX model
+//! queue = 256                 # steps waiting per ONNX model before episodes wait
+//! http_timeout_s = 30         # per request to an http follower
 //! max_moves = 5
 //! concat_guidances = true     # followers get all guidances so far
 //! keep_map = true             # followers keep the visited map across guidances
@@ -63,6 +68,15 @@ fn d_true() -> bool {
 fn d_moves() -> usize {
     5
 }
+fn d_one() -> usize {
+    1
+}
+fn d_queue() -> usize {
+    256
+}
+fn d_http_timeout() -> u64 {
+    30
+}
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -80,6 +94,12 @@ pub struct RunConfig {
     /// `all` or `ablation100` (the paper's 100-episode ablation split, seeded by `seed`).
     #[serde(default)]
     pub subset: crate::benchmark::subset::Subset,
+    /// `flexvln` (the pipeline) or `follower` (followers alone, no LLM).
+    #[serde(default)]
+    pub mode: RunMode,
+    /// `default` or `fine` (REVERIE `instructions_l`).
+    #[serde(default)]
+    pub instructions: InstructionSource,
 }
 
 fn d_dataset() -> DatasetName {
@@ -109,7 +129,7 @@ impl DatasetName {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { dataset: d_dataset(), split: d_split(), concurrency: d_concurrency(), max_steps: d_max_steps(), seed: 0, subset: Default::default() }
+        RunConfig { dataset: d_dataset(), split: d_split(), concurrency: d_concurrency(), max_steps: d_max_steps(), seed: 0, subset: Default::default(), mode: RunMode::Flexvln, instructions: InstructionSource::Default }
     }
 }
 
@@ -209,9 +229,23 @@ impl Default for VerifierConfig {
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "lowercase")]
-pub enum FollowerKind {
+pub enum RunMode {
+    /// The whole FlexVLN pipeline.
     #[default]
-    Builtin,
+    Flexvln,
+    /// Followers alone on the dataset's instruction (no LLM): the paper's "IF only" rows.
+    Follower,
+}
+
+/// Which instruction the episodes get.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum InstructionSource {
+    /// The dataset's own (REVERIE/SOON/CVDN-target high-level; R2R fine-grained).
+    #[default]
+    Default,
+    /// REVERIE `instructions_l` (data_v2): R2R-style instructions on REVERIE paths.
+    Fine,
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
@@ -225,8 +259,14 @@ pub enum EnsembleMode {
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct FollowerConfig {
-    #[serde(default)]
-    pub kind: FollowerKind,
+    #[serde(default = "crate::follower::spec::FollowerSpec::default_ensemble")]
+    pub models: Vec<crate::follower::spec::FollowerSpec>,
+    #[serde(default = "d_one")]
+    pub workers: usize,
+    #[serde(default = "d_queue")]
+    pub queue: usize,
+    #[serde(default = "d_http_timeout")]
+    pub http_timeout_s: u64,
     #[serde(default = "d_moves")]
     pub max_moves: usize,
     #[serde(default = "d_true")]
@@ -241,7 +281,12 @@ pub struct FollowerConfig {
 
 impl Default for FollowerConfig {
     fn default() -> Self {
-        FollowerConfig { kind: FollowerKind::Builtin, max_moves: d_moves(), concat_guidances: true, keep_map: true, ensemble: EnsembleMode::Arbiter, max_reasks: d_reasks() }
+        FollowerConfig {
+            models: crate::follower::spec::FollowerSpec::default_ensemble(),
+            workers: 1,
+            queue: d_queue(),
+            http_timeout_s: d_http_timeout(),
+            max_moves: d_moves(), concat_guidances: true, keep_map: true, ensemble: EnsembleMode::Arbiter, max_reasks: d_reasks() }
     }
 }
 

@@ -13,15 +13,15 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use crate::actors::gateway::{Chat, LlmGatewayActor};
+use crate::actors::followers::{EndEpisode, FollowerHandle};
 use crate::actors::models::{
-    ask_actor, EmbedderFactory, EnsembleActor, Follow, FollowerActor, FollowerFactory, LocatorActor, ModelError, PerceptionActor, Perceive, Plan, PlannerActor,
-    Propose, Rank, VerifierActor, Verify,
+    ask_actor, EmbedderFactory, EnsembleActor, Follow, LocatorActor, ModelError, PerceptionActor, Perceive, Plan, PlannerActor, Propose, Rank, VerifierActor, Verify,
 };
 use crate::agent::flexvln::precomputed::{bucket, PrecomputedObservations};
 use crate::pipeline::config::PerceptionSource;
 use crate::pipeline::vlm::{self, VlmInputs, VlmView};
 use crate::agent::flexvln::describe::{self, MoveText, Surroundings};
-use crate::agent::flexvln::follower::{decide, summed, Choice, Decision, Follower, KeywordFollower, Proposal};
+use crate::agent::flexvln::follower::{decide, summed, Choice, Decision, Proposal};
 use crate::agent::flexvln::observation::{self, Observation};
 use crate::agent::flexvln::planner::PlannerOutput;
 use crate::agent::flexvln::{arbiter, locator};
@@ -33,7 +33,7 @@ use crate::env::geometry::{self, Sector};
 use crate::env::{NavGraph, NodeIx};
 use crate::llm::reask::{ask_parsed, AskError};
 use crate::llm::{ChatReply, ChatRequest, ExperimentConfig, LlmError, Message};
-use crate::pipeline::config::{EnsembleMode, HistoryMode, PositionMode, Ranker};
+use crate::pipeline::config::{EnsembleMode, HistoryMode, PositionMode, Ranker, RunMode};
 use crate::prompts::{PromptError, PromptSet};
 
 /// The planner's six-part system principle, in order.
@@ -64,7 +64,7 @@ pub struct PipelineContext {
 pub struct ModelActors {
     pub gateway: Addr<LlmGatewayActor>,
     pub perception: Addr<PerceptionActor>,
-    pub followers: Vec<Addr<FollowerActor>>,
+    pub followers: Vec<FollowerHandle>,
     pub ensemble: Addr<EnsembleActor>,
     pub locator: Option<Addr<LocatorActor>>,
     pub planner: Addr<PlannerActor>,
@@ -72,23 +72,18 @@ pub struct ModelActors {
 }
 
 impl ModelActors {
-    /// Start the model actors (in the current actix system). Followers are the built-in
-    /// keyword presets; the locator is started only when `embedder` is given.
+    /// Start the model actors (in the current actix system) around the given followers
+    /// (see [`crate::actors::followers::start_followers`]); the locator is started only
+    /// when `embedder` is given.
     pub fn start(
         gateway: Addr<LlmGatewayActor>,
         graphs: Arc<HashMap<String, Arc<NavGraph>>>,
         objects: Arc<ObjectIndex>,
         precomputed: Option<Arc<PrecomputedObservations>>,
         embedder: Option<EmbedderFactory>,
+        followers: Vec<FollowerHandle>,
     ) -> ModelActors {
         let perception = PerceptionActor::start_supervised(graphs.clone(), objects.clone(), precomputed);
-        let followers: Vec<Addr<FollowerActor>> = KeywordFollower::presets()
-            .into_iter()
-            .map(|preset| {
-                let factory: FollowerFactory = Arc::new(move || Box::new(preset.clone()) as Box<dyn Follower>);
-                FollowerActor::start_supervised(factory, graphs.clone(), objects.clone())
-            })
-            .collect();
         let ensemble = EnsembleActor::start_supervised(followers.clone());
         let locator = embedder.map(LocatorActor::start_supervised);
         let planner = PlannerActor::start_supervised(gateway.clone());
@@ -96,7 +91,6 @@ impl ModelActors {
         ModelActors { gateway, perception, followers, ensemble, locator, planner, verifier }
     }
 }
-
 
 impl PipelineContext {
     pub fn new(config: ExperimentConfig, prompts: PromptSet, graphs: Arc<HashMap<String, Arc<NavGraph>>>, objects: Arc<ObjectIndex>, models: ModelActors) -> PipelineContext {
@@ -395,7 +389,7 @@ impl Runner<'_> {
             }
             let mut guidance_moves: Vec<MoveText> = Vec::new();
             for m in 0..cfg.follower.max_moves {
-                let step = Follow { scan: self.ep.scan.clone(), current: cur, heading, guidance: follow_text.clone(), moves: m, visited: visited.clone() };
+                let step = Follow { episode: self.ep.instr_id.clone(), scan: self.ep.scan.clone(), current: cur, heading, guidance: follow_text.clone(), moves: m, visited: visited.clone() };
                 let proposals: Vec<Proposal> = ask_actor(&self.ctx.models.ensemble, || Propose(step.clone())).await?;
                 let (choice, how) = match cfg.follower.ensemble {
                     EnsembleMode::Summed => (summed(&proposals), "summed"),
@@ -432,6 +426,45 @@ impl Runner<'_> {
         }
     }
 
+    /// The followers alone on the episode's instruction (`run.mode = "follower"`): summed
+    /// logits every step, until they stop or `run.max_steps` moves.
+    async fn follow_only(&mut self, rec: &mut EpisodeRecord) -> Result<(), Stop> {
+        let cfg = &self.ctx.config;
+        let start = self.graph.require(&self.ep.start).map_err(|e| Stop::Other(e.to_string()))?;
+        let (mut cur, mut heading) = (start, self.ep.heading);
+        let mut visited = vec![start];
+        let mut plan_rec = PlanRecord {
+            thought: String::new(),
+            direction: "front".into(),
+            guidance: self.ep.instruction.clone(),
+            feasible: None,
+            verdict_reason: None,
+            moves: Vec::new(),
+            stopped: false,
+        };
+        rec.end_reason = "step_cap".into();
+        for m in 0..cfg.run.max_steps {
+            let step = Follow { episode: self.ep.instr_id.clone(), scan: self.ep.scan.clone(), current: cur, heading, guidance: self.ep.instruction.clone(), moves: m, visited: visited.clone() };
+            let proposals: Vec<Proposal> = ask_actor(&self.ctx.models.ensemble, || Propose(step.clone())).await?;
+            let next = match summed(&proposals) {
+                Choice::Stop => {
+                    plan_rec.stopped = true;
+                    rec.end_reason = "finished".into();
+                    break;
+                }
+                Choice::Move(n) => n,
+            };
+            let mv = self.describe(cur, next, heading);
+            heading = self.graph.heading(cur, next);
+            plan_rec.moves.push(MoveRecord { to: mv.to.clone(), text: mv.text.clone(), decided_by: "summed".into() });
+            cur = next;
+            visited.push(next);
+            rec.trajectory.push(Step { viewpoint: self.graph.id(next).to_string(), heading, elevation: 0.0 });
+        }
+        rec.plans.push(plan_rec);
+        Ok(())
+    }
+
     async fn arbitrate(&mut self, cur: NodeIx, heading: f64, guidance: &str, done: &[MoveText], choices: &[Choice]) -> Result<Choice, Stop> {
         let options: Vec<MoveText> = choices
             .iter()
@@ -453,10 +486,15 @@ impl Runner<'_> {
         if self.ep.dataset != DatasetKind::Reverie || self.ctx.config.locator.ranker == Ranker::None {
             return Ok(());
         }
-        let p = &self.ctx.prompts;
-        let user = p.render("locator/user", &[("instruction", &self.ep.instruction)])?;
-        let req = self.request("locator", p.get("locator/system")?.text.clone(), user, p.hash_of(&["locator/system", "locator/user"])?)?;
-        let target = self.ask(req, self.ctx.config.locator.max_reasks, |s| locator::parse(s).map_err(|e| e.to_string())).await?;
+        let target = if self.ctx.config.run.mode == RunMode::Follower {
+            // No LLM in a follower-only run: rank the objects against the whole instruction.
+            self.ep.instruction.clone()
+        } else {
+            let p = &self.ctx.prompts;
+            let user = p.render("locator/user", &[("instruction", &self.ep.instruction)])?;
+            let req = self.request("locator", p.get("locator/system")?.text.clone(), user, p.hash_of(&["locator/system", "locator/user"])?)?;
+            self.ask(req, self.ctx.config.locator.max_reasks, |s| locator::parse(s).map_err(|e| e.to_string())).await?
+        };
         let last = rec.trajectory.last().map(|s| s.viewpoint.clone()).unwrap_or_else(|| self.ep.start.clone());
         let here: Vec<_> = self.ctx.objects.objects_at(&self.ep.scan, &last).to_vec();
         rec.pred_obj_id = Some(match (here.is_empty(), &self.ctx.models.locator) {
@@ -486,10 +524,16 @@ pub async fn run_episode(ctx: Arc<PipelineContext>, ep: Episode) -> EpisodeRecor
         return rec;
     };
     let mut runner = Runner { ctx: &ctx, ep: &ep, graph: &graph, rng: rand_chacha::ChaCha8Rng::from_rng(episode_rng(ctx.config.run.seed, &ep.instr_id)).unwrap_or_else(|_| rand_chacha::ChaCha8Rng::seed_from_u64(0)) };
-    let outcome = match runner.run(&mut rec).await {
+    let walked = match ctx.config.run.mode {
+        RunMode::Flexvln => runner.run(&mut rec).await,
+        RunMode::Follower => runner.follow_only(&mut rec).await,
+    };
+    let outcome = match walked {
         Ok(()) => runner.locate(&mut rec).await,
         Err(e) => Err(e),
     };
+    // Remote followers close the episode's session.
+    ctx.models.ensemble.do_send(EndEpisode { episode: ep.instr_id.clone() });
     if let Err(e) = outcome {
         let fatal = matches!(&e, Stop::Llm(l) | Stop::Ask(AskError::Llm(l)) | Stop::Model(ModelError::Llm(AskError::Llm(l))) if l.is_fatal());
         rec.end_reason = if fatal { "fatal" } else { "error" }.into();

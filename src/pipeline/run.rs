@@ -93,7 +93,7 @@ fn spawn_chaos(models: ModelActors, plan: ChaosPlan) {
             tokio::time::sleep(plan.every).await;
             models.perception.do_send(InjectPanic);
             for f in &models.followers {
-                f.do_send(InjectPanic);
+                f.inject_panic();
             }
             models.ensemble.do_send(InjectPanic);
             models.planner.do_send(InjectPanic);
@@ -213,7 +213,7 @@ async fn restarts(m: &ModelActors) -> u32 {
         + m.planner.send(Restarts).await.unwrap_or(0)
         + m.verifier.send(Restarts).await.unwrap_or(0);
     for f in &m.followers {
-        n += f.send(Restarts).await.unwrap_or(0);
+        n += f.restarts().await;
     }
     if let Some(l) = &m.locator {
         n += l.send(Restarts).await.unwrap_or(0);
@@ -258,6 +258,18 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     }
     if let Some(n) = opts.limit {
         episodes.truncate(n);
+    }
+    if config.run.instructions == crate::pipeline::config::InstructionSource::Fine {
+        // REVERIE `instructions_l`: the first fine-grained instruction of each episode.
+        for e in &mut episodes {
+            let Some(fine) = e.fine_instructions.first() else {
+                return Err(EvalError::Selection(format!(
+                    "run.instructions = \"fine\": episode {} of {} has no instructions_l (the v1 REVERIE split files carry them; data_v2 does not)",
+                    e.instr_id, config.run.split
+                )));
+            };
+            e.instruction = fine.clone();
+        }
     }
     let selection_sha256 = hex::encode(Sha256::digest(episodes.iter().map(|e| e.instr_id.as_str()).collect::<Vec<_>>().join("\n").as_bytes()));
     if let Some((index, count)) = opts.shard {
@@ -367,11 +379,22 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         let outcome = crate::benchmark::metrics::Outcome { path: &path, pred_obj_id: rec.pred_obj_id.as_deref(), obj_heading: None, obj_elevation: None };
         crate::benchmark::metrics::evaluate(g, scoring.objects.as_deref(), ep, &outcome).ok()?.sr.map(|sr| sr > 0.5)
     };
+    // What the trained followers read: objects by heading and house regions, per viewpoint.
+    let trained = config.follower.models.iter().any(|m| !matches!(m, crate::follower::spec::FollowerSpec::Http(_)) && !matches!(m, crate::follower::spec::FollowerSpec::Builtin(n) if crate::follower::spec::KEYWORD.contains(&n.as_str())));
+    let world = if trained {
+        let regions = crate::follower::world::RegionIndex::load(root)?;
+        Some(Arc::new(crate::follower::world::FollowerWorld::build(&graphs, &objects, &regions)))
+    } else {
+        None
+    };
+    let config_dir = opts.config.parent().unwrap_or(Path::new(".")).to_path_buf();
     let (records, model_restarts): (Vec<EpisodeRecord>, u32) = actix::System::new().block_on(async {
+        let followers = crate::actors::followers::start_followers(&config.follower, &config_dir, graphs.clone(), objects.clone(), world)
+            .map_err(|e| EvalError::Config(crate::llm::config::ConfigError::Field { path: opts.config.clone(), field: "follower.models".into(), expected: e }))?;
         let l = ledger.clone();
         let factory: GatewayFactory = Arc::new(move || Gateway::build(&llm_cfg, cache.clone(), l.clone(), &gw_opts));
         let gateway = LlmGatewayActor::start_supervised(factory);
-        let models = ModelActors::start(gateway, graphs.clone(), objects.clone(), precomputed, embedder);
+        let models = ModelActors::start(gateway, graphs.clone(), objects.clone(), precomputed, embedder, followers);
         if let Some(plan) = &opts.chaos {
             spawn_chaos(models.clone(), *plan);
         }
@@ -432,8 +455,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
             bar.inc(1);
             out.push(rec);
         }
-        (out, restarts(&models).await)
-    });
+        Ok::<_, EvalError>((out, restarts(&models).await))
+    })?;
     if model_restarts > 0 {
         tracing::warn!(model_restarts, "model actors were restarted during the run");
     }

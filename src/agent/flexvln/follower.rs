@@ -87,6 +87,7 @@ pub fn summed(proposals: &[Proposal]) -> Choice {
 
 /// What a follower sees at one step.
 pub struct FollowerInput<'a> {
+    pub scan: &'a str,
     pub graph: &'a NavGraph,
     pub current: NodeIx,
     pub heading: f64,
@@ -103,7 +104,8 @@ pub struct FollowerInput<'a> {
 /// A follower model: the built-in one here, trained or remote ones elsewhere.
 pub trait Follower: Send {
     fn name(&self) -> &str;
-    fn propose(&mut self, input: &FollowerInput<'_>) -> Proposal;
+    /// Logits for this step; an error is the model's own failure (it ends the episode).
+    fn propose(&mut self, input: &FollowerInput<'_>) -> Result<Proposal, String>;
 }
 
 /// The built-in keyword follower.
@@ -157,7 +159,7 @@ impl Follower for KeywordFollower {
         &self.name
     }
 
-    fn propose(&mut self, input: &FollowerInput<'_>) -> Proposal {
+    fn propose(&mut self, input: &FollowerInput<'_>) -> Result<Proposal, String> {
         let g = input.graph;
         let parts = clauses(input.guidance);
         // Each move works through one clause; the last one may be a "stop ..." clause.
@@ -195,6 +197,6 @@ impl Follower for KeywordFollower {
         } else {
             -1.0
         };
-        Proposal { candidates, logits, stop }
+        Ok(Proposal { candidates, logits, stop })
     }
 }
