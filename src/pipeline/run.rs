@@ -131,36 +131,54 @@ pub fn read_episode_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(e) => return Err(io(path, e)),
     };
-    let mut out = Vec::new();
-    let mut good_len = 0;
-    let mut offset = 0;
-    let lines: Vec<&str> = text.split_inclusive('\n').collect();
-    for (i, line) in lines.iter().enumerate() {
-        offset += line.len();
-        if line.trim().is_empty() {
-            good_len = offset;
-            continue;
-        }
-        match serde_json::from_str::<EpisodeRecord>(line.trim_end()) {
-            Ok(r) => {
-                out.push(r);
-                good_len = offset;
-            }
-            Err(_) if i + 1 == lines.len() => {
-                tracing::warn!(path = %path.display(), "dropping a torn last line of episodes.jsonl");
-            }
-            Err(e) => return Err(io(path, format!("line {}: not an episode record: {e}", i + 1))),
-        }
+    let parsed = parse_episode_records(path, &text)?;
+    if parsed.torn_line.is_some() {
+        tracing::warn!(path = %path.display(), "dropping a torn last line of episodes.jsonl");
     }
-    if good_len < text.len() {
+    if parsed.whole_len < text.len() {
         let f = std::fs::OpenOptions::new().write(true).open(path).map_err(|e| io(path, e))?;
-        f.set_len(good_len as u64).map_err(|e| io(path, e))?;
+        f.set_len(parsed.whole_len as u64).map_err(|e| io(path, e))?;
     } else if !text.is_empty() && !text.ends_with('\n') {
         // A complete last record without its newline: end the line before appending more.
         let mut f = std::fs::OpenOptions::new().append(true).open(path).map_err(|e| io(path, e))?;
         f.write_all(b"\n").map_err(|e| io(path, e))?;
     }
-    Ok(out)
+    Ok(parsed.records)
+}
+
+/// What [`parse_episode_records`] found in the text of an `episodes.jsonl`.
+#[derive(Debug, Clone)]
+pub struct ParsedRecords {
+    pub records: Vec<EpisodeRecord>,
+    /// Bytes of the text that hold whole records (less than its length after a torn line).
+    pub whole_len: usize,
+    /// The 1-based number of a torn last line (a crash or a write in progress), left out.
+    pub torn_line: Option<usize>,
+}
+
+/// Parse the text of `episodes.jsonl` without touching the file (readers of a run still in
+/// progress must not). An unparseable last line is torn and left out; a bad line before it
+/// is an error naming the line.
+pub fn parse_episode_records(path: &Path, text: &str) -> Result<ParsedRecords, EvalError> {
+    let mut records = Vec::new();
+    let (mut whole_len, mut offset, mut torn_line) = (0, 0, None);
+    let lines: Vec<&str> = text.split_inclusive('\n').collect();
+    for (i, line) in lines.iter().enumerate() {
+        offset += line.len();
+        if line.trim().is_empty() {
+            whole_len = offset;
+            continue;
+        }
+        match serde_json::from_str::<EpisodeRecord>(line.trim_end()) {
+            Ok(r) => {
+                records.push(r);
+                whole_len = offset;
+            }
+            Err(_) if i + 1 == lines.len() => torn_line = Some(i + 1),
+            Err(e) => return Err(io(path, format!("line {}: not an episode record: {e}", i + 1))),
+        }
+    }
+    Ok(ParsedRecords { records, whole_len, torn_line })
 }
 
 /// Put `records` in split order and write `submission.json` and `metrics.json` (the
@@ -169,14 +187,7 @@ pub fn read_episode_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError
 pub(crate) fn write_results(scoring: &ScoringContext, records: &mut [EpisodeRecord], oracle: bool, out: &Path) -> Result<serde_json::Value, EvalError> {
     let order: HashMap<&str, usize> = scoring.episodes.iter().enumerate().map(|(i, e)| (e.instr_id.as_str(), i)).collect();
     records.sort_by_key(|r| order.get(r.instr_id.as_str()).copied().unwrap_or(usize::MAX));
-    let mut entries: Vec<_> = records.iter().map(EpisodeRecord::entry).collect();
-    // REVERIE scores grounding only when every entry names an object: an episode that ended
-    // before locating anything names none (-1).
-    if entries.iter().any(|e| e.pred_obj_id.is_some()) {
-        for e in &mut entries {
-            e.pred_obj_id.get_or_insert_with(|| "-1".to_string());
-        }
-    }
+    let entries = submission_entries(records);
     let sub = submission::to_json(scoring.dataset, &entries);
     write_atomic(&out.join("submission.json"), serde_json::to_vec(&sub).unwrap_or_default().as_slice())?;
     let opts = ScoreOptions { expand: false, allow_missing: entries.len() < scoring.episodes.len() };
@@ -187,6 +198,19 @@ pub(crate) fn write_results(scoring: &ScoringContext, records: &mut [EpisodeReco
     }
     write_atomic(&out.join("metrics.json"), serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice())?;
     Ok(metrics)
+}
+
+/// The submission entries of `records`, in their order, as a run scores them.
+pub fn submission_entries(records: &[EpisodeRecord]) -> Vec<crate::benchmark::submission::Entry> {
+    let mut entries: Vec<_> = records.iter().map(EpisodeRecord::entry).collect();
+    // REVERIE scores grounding only when every entry names an object: an episode that ended
+    // before locating anything names none (-1).
+    if entries.iter().any(|e| e.pred_obj_id.is_some()) {
+        for e in &mut entries {
+            e.pred_obj_id.get_or_insert_with(|| "-1".to_string());
+        }
+    }
+    entries
 }
 
 /// What `metrics.json` says when perception used ground-truth annotations.
