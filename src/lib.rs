@@ -17,6 +17,8 @@
 //! - [`models`]: local models run with ort (the Object Locator's text embeddings).
 //! - [`perception`]: turning MP3D skybox images into the agent's four views.
 //! - [`prompts`]: prompt files, loaded, hashed and filled in.
+//! - [`report`]: `flexvln report`: an HTML page and Markdown of run directories (metric
+//!   tables like the paper's, cost, latency, failure reasons, trajectory plots).
 //! - [`actors`]: the supervised actix actors (pulled in from `actors/`): for now the
 //!   LLM gateway actor.
 //!
@@ -33,6 +35,7 @@ pub mod models;
 pub mod perception;
 pub mod pipeline;
 pub mod prompts;
+pub mod report;
 
 #[path = "../actors/mod.rs"]
 pub mod actors;

@@ -51,11 +51,30 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Write one self-contained HTML page (and Markdown) of run directories: metric tables,
+    /// cost, latency, failure reasons, trajectory plots
+    Report(ReportArgs),
     /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
     Llm {
         #[command(subcommand)]
         cmd: LlmCommand,
     },
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// Run directories written by `eval` or `merge` (one still in progress is reported as partial)
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// The HTML page; the Markdown is written next to it, with the extension .md
+    #[arg(long, value_name = "FILE", default_value = "report.html")]
+    out: PathBuf,
+    /// Trajectory plots per run: the first N episodes in split order, plus up to N failed ones
+    #[arg(long, value_name = "N", default_value_t = 10)]
+    plots: usize,
+    /// Plot exactly these episodes (comma-separated ids) instead
+    #[arg(long, value_delimiter = ',', value_name = "ID,...")]
+    plot_episodes: Option<Vec<String>>,
 }
 
 #[derive(Args)]
@@ -299,12 +318,33 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("{n} observations written to {}", args.out.display());
             Ok(ExitCode::SUCCESS)
         }
+        Command::Report(args) => report(&root, args),
         Command::Llm { cmd } => match cmd {
             LlmCommand::Bench(args) => llm_bench(args),
             LlmCommand::Ledger { file, json } => llm_ledger(&file, json),
             LlmCommand::MockServer(args) => llm_mock(args),
         },
     }
+}
+
+fn report(root: &DataRoot, args: ReportArgs) -> Result<ExitCode> {
+    let t = std::time::Instant::now();
+    let opts = flexvln::report::ReportOptions { runs: args.runs, plots: args.plots, plot_episodes: args.plot_episodes };
+    let r = flexvln::report::build(root, &opts)?;
+    let md = args.out.with_extension("md");
+    anyhow::ensure!(md != args.out, "--out {}: give the page a name that does not end in .md", args.out.display());
+    write_output(&args.out, r.html.as_bytes())?;
+    write_output(&md, r.markdown.as_bytes())?;
+    let episodes: usize = r.runs.iter().map(|x| x.files.records.len()).sum();
+    println!(
+        "{} run(s), {episodes} episodes, {} plots -> {} and {} ({:.2} s)",
+        r.runs.len(),
+        r.plots,
+        args.out.display(),
+        md.display(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 fn load_context(root: &DataRoot, split: &SplitArgs) -> Result<ScoringContext> {
