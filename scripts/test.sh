@@ -13,4 +13,14 @@ fi
 bash scripts/setup_models.sh
 export ORT_DYLIB_PATH="${FLEXVLN_MODELS:-$PWD/models}/onnxruntime/libonnxruntime.so.1.31.1"
 
+# The report test (tests/report.rs) loads a report page in a real headless Chromium
+# (Debian's `chromium`, about 110 MB); FLEXVLN_CHROMIUM may name another one.
+if [ -z "${FLEXVLN_CHROMIUM:-}" ] && ! command -v chromium >/dev/null 2>&1 \
+    && ! command -v chromium-browser >/dev/null 2>&1 && ! command -v google-chrome >/dev/null 2>&1; then
+    SUDO=""
+    if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
+    $SUDO apt-get update -qq
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium
+fi
+
 cargo test --locked

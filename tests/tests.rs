@@ -13,3 +13,4 @@ mod agent_text;
 mod render;
 mod embedding;
 mod pipeline;
+mod report;
