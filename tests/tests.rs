@@ -14,3 +14,4 @@ mod render;
 mod embedding;
 mod pipeline;
 mod followers;
+mod report;
