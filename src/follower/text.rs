@@ -53,8 +53,14 @@ pub fn is_stopword(w: &str) -> bool {
     )
 }
 
-/// Split an instruction into clauses: sentences, then `,`/`;` and the connectives
-/// "and then", "then", "and" (when what follows starts a new action).
+/// Split an instruction into clauses: sentences, then `,`/`;`, then the connectives
+/// "and then", "then", "and" when what follows starts a new action.
+///
+/// Feature version 1 (what the shipped models were trained on) looks only at the *first*
+/// occurrence of each connective in a piece: "past the table and chairs and turn left" stays
+/// one clause, because the first " and " is not followed by an action; and a piece that
+/// starts with "then" keeps it. Changing this changes the features: bump
+/// `FEATURE_VERSION` and retrain.
 pub fn clauses(text: &str) -> Vec<String> {
     let lower = text.to_ascii_lowercase();
     let mut out = Vec::new();
@@ -166,9 +172,12 @@ mod tests {
     use super::*;
 
     #[test]
-    fn clauses_split_on_actions_not_on_every_and() {
-        let c = clauses("Walk past the table and chairs and turn left. Stop at the door, then wait.");
-        assert_eq!(c, vec!["walk past the table and chairs", "turn left", "stop at the door", "wait"]);
+    fn clauses_split_on_sentences_commas_and_action_connectives() {
+        let c = clauses("Walk past the table and turn left. Stop at the door, then wait; go up the stairs and then stop.");
+        assert_eq!(c, vec!["walk past the table", "turn left", "stop at the door", "then wait", "go up the stairs", "stop"]);
+        // Version-1 behaviour the models were trained on: only the first " and " is tried.
+        let c = clauses("Walk past the table and chairs and turn left.");
+        assert_eq!(c, vec!["walk past the table and chairs and turn left"]);
     }
 
     #[test]
