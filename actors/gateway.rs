@@ -30,8 +30,15 @@ pub struct LlmGatewayActor {
 impl LlmGatewayActor {
     /// Start the actor, supervised, on a new arbiter (its own thread and runtime).
     pub fn start_supervised(factory: GatewayFactory) -> Addr<LlmGatewayActor> {
-        let arbiter = Arbiter::new();
-        Supervisor::start_in_arbiter(&arbiter.handle(), move |_| LlmGatewayActor {
+        Self::start_supervised_in(&Arbiter::new().handle(), factory)
+    }
+
+    /// Start the actor, supervised, on `arbiter`. The runs of a sweep each get one of these
+    /// on the session's gateway arbiter, all wrapping handles of one [`Gateway`]
+    /// ([`Gateway::for_run`]): the HTTP client and the limiters stay on the runtime they were
+    /// made on.
+    pub fn start_supervised_in(arbiter: &ArbiterHandle, factory: GatewayFactory) -> Addr<LlmGatewayActor> {
+        Supervisor::start_in_arbiter(arbiter, move |_| LlmGatewayActor {
             factory,
             gateway: Err(LlmError::Unavailable),
             restarts: 0,

@@ -37,6 +37,9 @@ enum Command {
     Episodes(EpisodesArgs),
     /// Run a split with the FlexVLN pipeline into a run directory
     Eval(EvalArgs),
+    /// Run a grid of experiments as one session (one gateway, cache and rate limit), each in
+    /// its own run directory; resumable as a whole
+    Sweep(SweepArgs),
     /// Run the vlm perception source offline and write a precomputed observations file
     Perceive(PerceiveArgs),
     /// Join the shards of one run into a run directory (metrics recomputed from the records)
@@ -105,6 +108,38 @@ struct EvalArgs {
     #[arg(long, value_name = "USD")]
     max_usd: Option<f64>,
     /// Print the metrics as one JSON object
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct SweepArgs {
+    /// The sweep file (see configs/sweep_ablations.toml)
+    #[arg(value_name = "SWEEP.toml", required_unless_present = "resume")]
+    file: Option<PathBuf>,
+    /// Sweep directory (default: runs/<sweep name>)
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Continue the sweep in this directory: finished runs are skipped, partial ones resumed
+    #[arg(long, value_name = "SWEEP_DIR", conflicts_with_all = ["file", "out", "limit"])]
+    resume: Option<PathBuf>,
+    /// List the runs (and, for an existing sweep, where each stands) after checking every
+    /// file, key, value and model; run nothing, write nothing
+    #[arg(long)]
+    dry_run: bool,
+    /// Episodes in flight across the sweep (default: the sweep file's, else the largest run.concurrency)
+    #[arg(long)]
+    concurrency: Option<usize>,
+    /// Only the first N episodes of every run
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Stop making paid LLM calls once the sweep has spent this many dollars
+    #[arg(long, value_name = "USD")]
+    max_usd: Option<f64>,
+    /// Run shard I of N of every run's episodes (as `eval --shard`)
+    #[arg(long, value_name = "I/N")]
+    shard: Option<String>,
+    /// Print the summary as JSON
     #[arg(long)]
     json: bool,
 }
@@ -276,6 +311,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Baseline(args) => run_baseline(&root, args),
         Command::Episodes(args) => episodes(&root, args),
         Command::Eval(args) => run_eval(&root, args),
+        Command::Sweep(args) => run_sweep(&root, args),
         Command::Merge { runs, out, json } => {
             let m = flexvln::pipeline::merge::merge(&root, &runs, &out)?;
             if json {
@@ -441,6 +477,8 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
     // Every request of a bench is distinct and must reach the provider.
     llm.cache.mode = CacheMode::Off;
     llm.validate(args.config.as_deref().unwrap_or(Path::new("(flags)")))?;
+    // A shared limiter that cannot be reached is an error now, not on the first call.
+    flexvln::pipeline::run::check_limiters(&llm)?;
     let ledger = std::sync::Arc::new(flexvln::llm::Ledger::open("bench", args.ledger.as_deref())?);
     let cache = std::sync::Arc::new(flexvln::llm::cache::ResponseCache::new(CacheMode::Off, "."));
     let opts = flexvln::llm::bench::BenchOptions {
@@ -557,6 +595,45 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
         print!("{}", s.ledger.table());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn run_sweep(root: &DataRoot, args: SweepArgs) -> Result<ExitCode> {
+    use flexvln::pipeline::sweep::{self, SweepOptions};
+    let mut opts = match (&args.resume, &args.file) {
+        (Some(dir), _) => SweepOptions::resuming(dir)?,
+        (None, Some(file)) => {
+            let out = match &args.out {
+                Some(o) => o.clone(),
+                None => PathBuf::from("runs").join(sweep::Sweep::load(file)?.name),
+            };
+            SweepOptions { file: file.clone(), out, limit: args.limit, shard: shard_of(args.shard.as_deref())?, ..Default::default() }
+        }
+        (None, None) => anyhow::bail!("give SWEEP.toml or --resume SWEEP_DIR"),
+    };
+    opts.concurrency = args.concurrency;
+    opts.max_usd = args.max_usd;
+    opts.progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    if args.dry_run {
+        let (s, rows) = sweep::plan(root, &opts)?;
+        if args.json {
+            println!("{}", serde_json::json!({"name": s.name, "out": opts.out, "runs": rows}));
+        } else {
+            println!("sweep `{}`: {} runs -> {}", s.name, rows.len(), opts.out.display());
+            print!("{}", sweep::plan_table(&rows));
+            let models: Vec<String> = s.llm.models.iter().map(|(k, m)| format!("{k} ({})", m.model)).collect();
+            println!("one gateway for all runs: {}; cache {:?} at {}", models.join(", "), s.llm.cache.mode, s.llm.cache.dir.display());
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
+    let s = sweep::sweep(root, &opts)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&s)?);
+    } else {
+        println!("sweep `{}`: {} runs in {:.1} s -> {} ({} calls to the provider this session)", s.name, s.rows.len(), s.wall_s, s.out.display(), s.provider_calls);
+        print!("{}", s.table());
+    }
+    let incomplete = s.rows.iter().any(|r| r.status == "stopped" || r.status == "failed");
+    Ok(if incomplete { ExitCode::FAILURE } else { ExitCode::SUCCESS })
 }
 
 /// `--shard I/N`, else the array-job environment of Slurm or Kubernetes.

@@ -373,7 +373,7 @@ async fn the_budget_stops_new_calls_and_lets_in_flight_ones_finish() {
     server.set_default(Behaviour::WrongUsage { prompt_tokens: 10_000, completion_tokens: 0, cached_tokens: 0 });
     // $1 per million input tokens: each call costs $0.01.
     let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-    let r = rig(&config(&server, |_| {}), CacheMode::Off, None, GatewayOptions { max_usd: Some(0.025), in_flight: Some(in_flight.clone()) });
+    let r = rig(&config(&server, |_| {}), CacheMode::Off, None, GatewayOptions { max_usd: Some(0.025), in_flight: Some(in_flight.clone()), ..Default::default() });
     let calls: Vec<_> = (0..6).map(|i| {
         let gw = r.gw.clone();
         tokio::spawn(async move { gw.chat(ask(&format!("q{i}"))).await })

@@ -203,6 +203,9 @@ fn every_config_file_parses_and_names_a_model_for_each_role_it_uses() {
     for entry in std::fs::read_dir(&dir).unwrap() {
         let p = entry.unwrap().path();
         if p.extension().is_some_and(|e| e == "toml") {
+            if p.file_name().unwrap().to_str().unwrap().starts_with("sweep_") {
+                continue; // sweep files: tests/sweep.rs
+            }
             let cfg = flexvln::llm::ExperimentConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
             if p.file_name().unwrap().to_str().unwrap().starts_with("llm_") {
                 continue;

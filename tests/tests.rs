@@ -13,3 +13,5 @@ mod agent_text;
 mod render;
 mod embedding;
 mod pipeline;
+mod sweep;
+mod rate_limits;

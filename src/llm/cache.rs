@@ -7,13 +7,21 @@
 //! never are. A write goes to a unique temporary file in the same directory and is renamed
 //! into place, so a crash leaves no torn entry and concurrent writers of one key are safe
 //! (the last rename wins; both wrote the same reply).
+//!
+//! In read-write mode, [`ResponseCache::lookup`] also makes identical calls that are in
+//! flight at the same time (two runs of a sweep asking the same question) cost one: the
+//! first miss *claims* the key, later lookups of it wait until the claim ends and then read
+//! the entry it stored (or, if that call failed, one of them claims the key in turn).
 
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 use std::io::Write;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use tokio::sync::Notify;
 
 use super::config::CacheMode;
 use super::request::{ChatRequest, Usage};
@@ -34,6 +42,34 @@ pub struct ResponseCache {
     mode: CacheMode,
     dir: PathBuf,
     seq: AtomicU64,
+    /// Keys claimed by a call in flight, with what their waiters wait on.
+    claims: Claims,
+}
+
+type Claims = Arc<Mutex<HashMap<String, Arc<Notify>>>>;
+
+/// What [`ResponseCache::lookup`] found.
+#[derive(Debug)]
+pub enum Lookup {
+    Hit(CacheEntry),
+    /// Not stored: make the call, [`ResponseCache::put`] its reply, then drop the claim.
+    Miss(Claim),
+}
+
+/// The right to make the call for a key; identical lookups wait until it is dropped.
+#[derive(Debug)]
+pub struct Claim {
+    held: Option<(String, Claims)>,
+}
+
+impl Drop for Claim {
+    fn drop(&mut self) {
+        if let Some((key, claims)) = self.held.take() {
+            if let Some(n) = claims.lock().unwrap_or_else(|p| p.into_inner()).remove(&key) {
+                n.notify_waiters();
+            }
+        }
+    }
 }
 
 /// The canonical request that the key hashes (also useful for debugging a miss).
@@ -59,7 +95,42 @@ pub fn key_of(canonical: &Value) -> String {
 
 impl ResponseCache {
     pub fn new(mode: CacheMode, dir: impl Into<PathBuf>) -> ResponseCache {
-        ResponseCache { mode, dir: dir.into(), seq: AtomicU64::new(0) }
+        ResponseCache { mode, dir: dir.into(), seq: AtomicU64::new(0), claims: Arc::default() }
+    }
+
+    /// A stored reply, or the claim to make the call. In read-write mode a key claimed by a
+    /// call in flight is waited for (then read); other modes never wait.
+    pub async fn lookup(&self, key: &str) -> Lookup {
+        loop {
+            if let Some(hit) = self.get(key) {
+                return Lookup::Hit(hit);
+            }
+            if self.mode != CacheMode::ReadWrite {
+                return Lookup::Miss(Claim { held: None });
+            }
+            let notify = {
+                let mut claims = self.claims.lock().unwrap_or_else(|p| p.into_inner());
+                match claims.get(key) {
+                    Some(n) => n.clone(),
+                    None => {
+                        // Stored between the read above and taking the lock?
+                        if let Some(hit) = self.get(key) {
+                            return Lookup::Hit(hit);
+                        }
+                        claims.insert(key.to_string(), Arc::new(Notify::new()));
+                        return Lookup::Miss(Claim { held: Some((key.to_string(), self.claims.clone())) });
+                    }
+                }
+            };
+            // Register before checking again, so a release in between is not missed.
+            let released = notify.notified();
+            tokio::pin!(released);
+            released.as_mut().enable();
+            if !self.claims.lock().unwrap_or_else(|p| p.into_inner()).get(key).is_some_and(|n| Arc::ptr_eq(n, &notify)) {
+                continue;
+            }
+            released.await;
+        }
     }
 
     pub fn mode(&self) -> CacheMode {

@@ -16,6 +16,8 @@
 //! price_output_per_mtok = 0.60
 //! image_tokens = 765                # token estimate charged per image part
 //! tokenizer = "auto"                # auto | o200k_base | cl100k_base | estimate
+//! # Optional: share rpm/tpm with other processes through Redis (default: this process only)
+//! limiter = { backend = "redis", url = "redis://127.0.0.1:6379/", key = "flexvln" }
 //!
 //! [llm.roles]                       # optional: role -> model key
 //! planner = "planner"
@@ -109,6 +111,82 @@ pub struct ModelConfig {
     pub image_tokens: u32,
     #[serde(default)]
     pub tokenizer: Tokenizer,
+    /// Where `rpm`/`tpm` are counted: this process (default) or a Redis shared by several.
+    #[serde(default, skip_serializing_if = "LimiterConfig::is_local_default")]
+    pub limiter: LimiterConfig,
+}
+
+/// Where a model's rate limits are counted.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum LimiterBackend {
+    /// In this process: shards split the limits statically (`--shard I/N` gives each 1/N).
+    #[default]
+    Local,
+    /// In Redis, shared by every process that names the same `url` and `key`
+    /// (see [`crate::llm::limiter::redis`]).
+    Redis,
+}
+
+/// `limiter = { backend = "redis", url = "redis://host:6379/", key = "flexvln" }`.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LimiterConfig {
+    #[serde(default)]
+    pub backend: LimiterBackend,
+    /// The Redis URL (`redis://host:port/db`); default `redis://127.0.0.1:6379/`. It may not
+    /// hold a password: give one in the variable `url_env` names.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub url: Option<String>,
+    /// The NAME of an environment variable holding the URL (for URLs with a password).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub url_env: Option<String>,
+    /// Prefix of the Redis keys; the state of a model lives at `<key>:<provider model>`.
+    #[serde(default = "default_limiter_key")]
+    pub key: String,
+    /// How long calls wait for an unreachable Redis before the run stops (fail closed).
+    #[serde(default = "default_max_outage")]
+    pub max_outage_s: f64,
+}
+
+fn default_limiter_key() -> String {
+    "flexvln".into()
+}
+fn default_max_outage() -> f64 {
+    30.0
+}
+
+impl Default for LimiterConfig {
+    fn default() -> Self {
+        LimiterConfig { backend: LimiterBackend::Local, url: None, url_env: None, key: default_limiter_key(), max_outage_s: default_max_outage() }
+    }
+}
+
+impl LimiterConfig {
+    fn is_local_default(&self) -> bool {
+        *self == LimiterConfig::default()
+    }
+
+    /// The Redis URL to connect to: `url_env`'s value, else `url`, else the local default.
+    /// Errors name the field.
+    pub fn resolved_url(&self) -> Result<String, String> {
+        match &self.url_env {
+            Some(var) => std::env::var(var).ok().filter(|v| !v.is_empty()).ok_or_else(|| format!("environment variable {var} (limiter.url_env) is not set")),
+            None => Ok(self.url.clone().unwrap_or_else(|| "redis://127.0.0.1:6379/".into())),
+        }
+    }
+}
+
+/// A URL with any password replaced by `***` (for logs and errors).
+pub fn redact_url(url: &str) -> String {
+    match reqwest::Url::parse(url) {
+        Ok(mut u) if u.password().is_some() => {
+            let _ = u.set_password(Some("***"));
+            u.to_string()
+        }
+        Ok(u) => u.to_string(),
+        Err(_) => "<unparseable URL>".into(),
+    }
 }
 
 fn default_max_tokens() -> u32 {
@@ -142,6 +220,7 @@ impl ModelConfig {
             price_output_per_mtok: 0.0,
             image_tokens: default_image_tokens(),
             tokenizer: Tokenizer::Auto,
+            limiter: LimiterConfig::default(),
         }
     }
 
@@ -369,6 +448,34 @@ impl LlmConfig {
             if m.max_in_flight == 0 {
                 return Err(bad(f("max_in_flight"), "a positive integer"));
             }
+            if m.limiter.backend == LimiterBackend::Redis {
+                if let Some(url) = &m.limiter.url {
+                    match reqwest::Url::parse(url) {
+                        Ok(u) if matches!(u.scheme(), "redis" | "redis+unix" | "unix") => {
+                            if u.password().is_some() {
+                                return Err(bad(f("limiter.url"), "a URL without a password (name a variable holding the full URL in limiter.url_env)"));
+                            }
+                        }
+                        _ => return Err(bad(f("limiter.url"), "a redis:// or redis+unix:// URL, e.g. redis://127.0.0.1:6379/ (TLS is not built in)")),
+                    }
+                }
+                if let Some(k) = &m.limiter.url_env {
+                    if k.is_empty() || k.contains(char::is_whitespace) || k.contains("://") {
+                        return Err(bad(f("limiter.url_env"), "the NAME of an environment variable holding the Redis URL"));
+                    }
+                }
+                if m.limiter.key.is_empty() || m.limiter.key.contains(char::is_whitespace) {
+                    return Err(bad(f("limiter.key"), "a non-empty key prefix without spaces"));
+                }
+                if !(m.limiter.max_outage_s >= 0.0 && m.limiter.max_outage_s.is_finite()) {
+                    return Err(bad(f("limiter.max_outage_s"), "a non-negative number of seconds"));
+                }
+                if m.rpm.is_none() && m.tpm.is_none() {
+                    return Err(bad(f("limiter"), "rpm and/or tpm to share (a shared limiter without limits limits nothing)"));
+                }
+            } else if m.limiter != LimiterConfig::default() {
+                return Err(bad(f("limiter.backend"), "\"redis\" when url, url_env, key or max_outage_s are given"));
+            }
             for (name, v) in [
                 ("price_input_per_mtok", m.price_input_per_mtok),
                 ("price_cached_input_per_mtok", m.price_cached_input_per_mtok),
@@ -376,6 +483,25 @@ impl LlmConfig {
             ] {
                 if !(v >= 0.0 && v.is_finite()) {
                     return Err(bad(f(name), "a non-negative price in dollars per million tokens"));
+                }
+            }
+        }
+        // Keys calling the same model at the same endpoint share one limiter (the provider
+        // counts them together), so they must agree on it.
+        let mut seen: BTreeMap<(Option<&str>, &str), &str> = BTreeMap::new();
+        for (key, m) in &self.models {
+            match seen.get(&(m.base_url.as_deref(), m.model.as_str())) {
+                Some(first) => {
+                    let f = &self.models[*first];
+                    if (f.rpm, f.tpm, &f.limiter) != (m.rpm, m.tpm, &m.limiter) {
+                        return Err(bad(
+                            format!("llm.models.{key}.rpm"),
+                            &format!("the same rpm, tpm and limiter as llm.models.{first}, which calls `{}` at the same endpoint (the provider counts both against one limit)", m.model),
+                        ));
+                    }
+                }
+                None => {
+                    seen.insert((m.base_url.as_deref(), m.model.as_str()), key);
                 }
             }
         }

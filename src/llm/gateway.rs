@@ -16,6 +16,15 @@
 //! scaled), up to `retry.max_attempts` attempts. `x-ratelimit-remaining-*` /
 //! `x-ratelimit-reset-*` headers resync the model's buckets on every answer.
 //!
+//! Identical calls in flight at once are made once: the cache lets one of them through and
+//! the others wait for its entry (read-write mode; see [`ResponseCache::lookup`]).
+//!
+//! One gateway can serve several runs at once (a sweep): [`Gateway::for_run`] gives a run a
+//! handle that shares the models, limiters, HTTP client, cache and halt state, and records
+//! the run's calls in the run's own ledger (with its own budget). Model keys that call the
+//! same provider model at the same endpoint share one limiter: the provider counts them
+//! together.
+//!
 //! The gateway is plain async code; [`crate::actors::gateway::LlmGatewayActor`] runs it
 //! under actix supervision. Build it inside the tokio runtime it will run on: the HTTP client
 //! and the limiters' dispatchers belong to that runtime.
@@ -28,9 +37,9 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tokio::sync::Semaphore;
 
 use super::cache::{self, CacheEntry, ResponseCache};
-use super::config::{LlmConfig, ModelConfig, RetryConfig};
+use super::config::{LimiterBackend, LlmConfig, ModelConfig, RetryConfig};
 use super::ledger::{CallRecord, Ledger};
-use super::limiter::RateLimiter;
+use super::limiter::{LimitError, Limiter, RateLimiter};
 use super::request::{ChatReply, ChatRequest, Usage};
 use super::tokens;
 
@@ -48,12 +57,14 @@ pub enum LlmError {
     Unavailable,
     #[error("LLM configuration: {0}")]
     Config(String),
+    #[error("model `{model}`: {message}; the run is stopped (resume it once the limiter works)")]
+    RateLimiter { model: String, message: String },
 }
 
 impl LlmError {
     /// Whether the whole run must stop (as opposed to this one call failing).
     pub fn is_fatal(&self) -> bool {
-        matches!(self, LlmError::Fatal { .. } | LlmError::BudgetExhausted { .. } | LlmError::Config(_))
+        matches!(self, LlmError::Fatal { .. } | LlmError::BudgetExhausted { .. } | LlmError::Config(_) | LlmError::RateLimiter { .. })
     }
 }
 
@@ -72,7 +83,7 @@ struct ModelRuntime {
     cfg: ModelConfig,
     url: String,
     api_key: Option<ApiKey>,
-    limiter: Arc<RateLimiter>,
+    limiter: Limiter,
     in_flight: Semaphore,
 }
 
@@ -84,6 +95,10 @@ pub struct GatewayOptions {
     /// Counts calls in flight at the provider (shared, so progress displays can read it and
     /// it survives a gateway restart).
     pub in_flight: Option<Arc<std::sync::atomic::AtomicUsize>>,
+    /// This process is one of N shards that split the local rate limits statically: each
+    /// model's `rpm`/`tpm` are divided by N (at least 1). Shared (Redis) limiters are not
+    /// divided. `None` or 1: the full limits.
+    pub limit_share: Option<u32>,
 }
 
 /// Decrements the in-flight counter when a call ends, however it ends.
@@ -111,8 +126,9 @@ struct Inner {
     retry: RetryConfig,
     client: reqwest::Client,
     cache: Arc<ResponseCache>,
-    ledger: Arc<Ledger>,
+    /// The budget of everything this gateway serves, against `spend`'s total.
     max_usd: Option<f64>,
+    spend: Arc<Ledger>,
     in_flight: Option<Arc<std::sync::atomic::AtomicUsize>>,
     halted: Mutex<Option<LlmError>>,
 }
@@ -129,6 +145,10 @@ impl Drop for Inner {
 #[derive(Clone)]
 pub struct Gateway {
     inner: Arc<Inner>,
+    /// Where this handle's calls are recorded.
+    ledger: Arc<Ledger>,
+    /// This handle's own budget, against `ledger`'s total (see [`Gateway::for_run`]).
+    run_max_usd: Option<f64>,
 }
 
 impl Gateway {
@@ -145,6 +165,10 @@ impl Gateway {
             .build()
             .map_err(|e| LlmError::Config(format!("cannot build the HTTP client: {e}")))?;
         let mut models = BTreeMap::new();
+        // One limiter per (endpoint, provider model): keys that call the same model share it
+        // (`LlmConfig::validate` makes sure they give the same limits).
+        let mut limiters: BTreeMap<(String, String), Limiter> = BTreeMap::new();
+        let share = opts.limit_share.unwrap_or(1).max(1);
         for (key, cfg) in &config.models {
             let api_key = match cfg.resolved_key_env() {
                 None => None,
@@ -157,13 +181,31 @@ impl Gateway {
                     }
                 },
             };
+            let url = format!("{}/chat/completions", cfg.resolved_base_url());
+            let limiter = match limiters.get(&(url.clone(), cfg.model.clone())) {
+                Some(l) => l.clone(),
+                None => {
+                    let l = match cfg.limiter.backend {
+                        LimiterBackend::Local => {
+                            let (rpm, tpm) = shared_out(cfg.rpm, cfg.tpm, share);
+                            if share > 1 {
+                                tracing::info!(model = %key, ?rpm, ?tpm, "rate limits split statically: this shard gets 1/{share}");
+                            }
+                            Limiter::Local(RateLimiter::new(rpm, tpm))
+                        }
+                        LimiterBackend::Redis => Limiter::Redis(super::limiter::redis::RedisLimiter::new(key, cfg, cfg.rpm, cfg.tpm).map_err(LlmError::Config)?),
+                    };
+                    limiters.insert((url.clone(), cfg.model.clone()), l.clone());
+                    l
+                }
+            };
             models.insert(
                 key.clone(),
                 ModelRuntime {
                     key: key.clone(),
-                    url: format!("{}/chat/completions", cfg.resolved_base_url()),
+                    url,
                     api_key,
-                    limiter: RateLimiter::new(cfg.rpm, cfg.tpm),
+                    limiter,
                     in_flight: Semaphore::new(cfg.max_in_flight),
                     cfg: cfg.clone(),
                 },
@@ -175,20 +217,30 @@ impl Gateway {
                 retry: config.retry,
                 client,
                 cache,
-                ledger,
                 max_usd: opts.max_usd.or(config.max_usd),
+                spend: ledger.clone(),
                 in_flight: opts.in_flight.clone(),
                 halted: Mutex::new(None),
             }),
+            ledger,
+            run_max_usd: None,
         })
     }
 
+    /// A handle for one run of several served together: the same models, limiters, client,
+    /// cache and halt state; calls recorded in `ledger` (which should count into the ledger
+    /// this gateway was built with, see [`Ledger::with_parent`], so the shared budget sees
+    /// them); no new paid call once `ledger` passes `max_usd`.
+    pub fn for_run(&self, ledger: Arc<Ledger>, max_usd: Option<f64>) -> Gateway {
+        Gateway { inner: self.inner.clone(), ledger, run_max_usd: max_usd }
+    }
+
     pub fn ledger(&self) -> &Arc<Ledger> {
-        &self.inner.ledger
+        &self.ledger
     }
 
     /// The limiter of a model key (tests and reports).
-    pub fn limiter(&self, key: &str) -> Option<&Arc<RateLimiter>> {
+    pub fn limiter(&self, key: &str) -> Option<&Limiter> {
         self.inner.models.get(key).map(|m| &m.limiter)
     }
 
@@ -219,32 +271,39 @@ impl Gateway {
             ..Default::default()
         };
 
-        // 1. Cache.
+        // 1. Cache. A miss claims the key until this call ends: identical calls made
+        // meanwhile wait for its entry instead of paying for it again.
         let key = cache::key_of(&cache::canonical(&req, &m.cfg.model, temperature, max_tokens));
-        if let Some(hit) = inner.cache.get(&key) {
-            record.cache_hit = true;
-            record.prompt_tokens = hit.usage.prompt_tokens;
-            record.completion_tokens = hit.usage.completion_tokens;
-            record.cached_tokens = hit.usage.cached_tokens;
-            record.latency_ms = ms(started.elapsed());
-            record.ts_ms = now_ms();
-            inner.ledger.record(record);
-            return Ok(ChatReply {
-                content: hit.content,
-                usage: hit.usage,
-                cache_hit: true,
-                attempts: 0,
-                queue_wait: Duration::ZERO,
-                latency: started.elapsed(),
-                cost_usd: 0.0,
-            });
-        }
+        let _claim = match inner.cache.lookup(&key).await {
+            cache::Lookup::Miss(claim) => claim,
+            cache::Lookup::Hit(hit) => {
+                record.cache_hit = true;
+                record.prompt_tokens = hit.usage.prompt_tokens;
+                record.completion_tokens = hit.usage.completion_tokens;
+                record.cached_tokens = hit.usage.cached_tokens;
+                record.latency_ms = ms(started.elapsed());
+                record.ts_ms = now_ms();
+                self.ledger.record(record);
+                return Ok(ChatReply {
+                    content: hit.content,
+                    usage: hit.usage,
+                    cache_hit: true,
+                    attempts: 0,
+                    queue_wait: Duration::ZERO,
+                    latency: started.elapsed(),
+                    cost_usd: 0.0,
+                });
+            }
+        };
 
-        // 2. Budget: no new paid call once the ledger has passed it.
-        if let Some(limit) = inner.max_usd {
-            let spent = inner.ledger.total_cost();
-            if spent >= limit {
-                return Err(LlmError::BudgetExhausted { spent, limit });
+        // 2. Budget: no new paid call once the ledger has passed it (the run's, then the
+        // gateway's as a whole).
+        for (limit, ledger) in [(self.run_max_usd, &self.ledger), (inner.max_usd, &inner.spend)] {
+            if let Some(limit) = limit {
+                let spent = ledger.total_cost();
+                if spent >= limit {
+                    return Err(LlmError::BudgetExhausted { spent, limit });
+                }
             }
         }
 
@@ -261,8 +320,10 @@ impl Gateway {
         while attempts < inner.retry.max_attempts {
             attempts += 1;
             let t = Instant::now();
-            if !m.limiter.acquire(charge).await {
-                return Err(LlmError::Unavailable);
+            match m.limiter.acquire(charge).await {
+                Ok(()) => {}
+                Err(LimitError::Closed) => return Err(LlmError::Unavailable),
+                Err(LimitError::Shared(message)) => return Err(self.halt_on_limiter(record, attempts, queue_wait, message)),
             }
             queue_wait += t.elapsed();
             let call_started = Instant::now();
@@ -289,7 +350,7 @@ impl Gateway {
                     record.http_status = Some(status);
                     record.cost_usd = cost;
                     record.ts_ms = now_ms();
-                    inner.ledger.record(record);
+                    self.ledger.record(record);
                     return Ok(ChatReply { content, usage, cache_hit: false, attempts, queue_wait, latency, cost_usd: cost });
                 }
                 Attempt::Retry { status, message, retry_after, rate_limited } => {
@@ -325,7 +386,7 @@ impl Gateway {
         record.error = Some(message.clone());
         record.ts_ms = now_ms();
         let model = record.model.clone();
-        self.inner.ledger.record(record);
+        self.ledger.record(record);
         if fatal {
             let err = LlmError::Fatal { model, status, message };
             let mut halted = self.inner.halted.lock().unwrap_or_else(|p| p.into_inner());
@@ -337,6 +398,22 @@ impl Gateway {
         } else {
             LlmError::Failed { model, status, message, attempts }
         }
+    }
+
+    /// The shared limiter cannot count calls any more: record the call, halt the gateway.
+    fn halt_on_limiter(&self, mut record: CallRecord, attempts: u32, queue_wait: Duration, message: String) -> LlmError {
+        record.attempts = attempts.saturating_sub(1);
+        record.queue_wait_ms = ms(queue_wait);
+        record.error = Some(message.clone());
+        record.ts_ms = now_ms();
+        let err = LlmError::RateLimiter { model: record.model.clone(), message };
+        self.ledger.record(record);
+        let mut halted = self.inner.halted.lock().unwrap_or_else(|p| p.into_inner());
+        if halted.is_none() {
+            tracing::error!("{err}");
+            *halted = Some(err.clone());
+        }
+        halted.clone().unwrap_or(err)
     }
 
     async fn attempt(&self, m: &ModelRuntime, body: &Value) -> Attempt {
@@ -439,13 +516,18 @@ fn retry_after(h: &reqwest::header::HeaderMap) -> Option<Duration> {
         .or_else(|| header(h, "retry-after").and_then(parse_duration))
 }
 
-fn resync(limiter: &RateLimiter, h: &reqwest::header::HeaderMap) {
+fn resync(limiter: &Limiter, h: &reqwest::header::HeaderMap) {
     let num = |n: &str| header(h, n).and_then(|v| v.parse::<u64>().ok());
     let dur = |n: &str| header(h, n).and_then(parse_duration);
     let (rr, rt) = (num("x-ratelimit-remaining-requests"), num("x-ratelimit-remaining-tokens"));
     if rr.is_some() || rt.is_some() {
         limiter.resync(rr, dur("x-ratelimit-reset-requests"), rt, dur("x-ratelimit-reset-tokens"));
     }
+}
+
+/// A shard's static share of a model's limits (at least 1 of each).
+fn shared_out(rpm: Option<u32>, tpm: Option<u64>, share: u32) -> (Option<u32>, Option<u64>) {
+    (rpm.map(|r| (r / share).max(1)), tpm.map(|t| (t / u64::from(share)).max(1)))
 }
 
 /// Parse `Retry-After` / `x-ratelimit-reset-*` values: plain seconds (`2`, `0.5`) or

@@ -5,6 +5,10 @@
 //! fsyncs once (group commit), so the gateway's event loop never waits on the disk;
 //! [`Ledger::flush`] waits until everything recorded so far is durable. Totals are also kept
 //! in memory, so the `max_usd` budget is checked without reading the file.
+//!
+//! A ledger can count into a parent ([`Ledger::with_parent`]): each run of a sweep has its
+//! own file, and the sweep's in-memory ledger sums them all for the sweep's budget and
+//! progress.
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -155,6 +159,7 @@ pub struct Ledger {
     writer: Mutex<Option<std::thread::JoinHandle<()>>>,
     summary: Mutex<LedgerSummary>,
     write_error: std::sync::Arc<Mutex<Option<String>>>,
+    parent: Option<std::sync::Arc<Ledger>>,
 }
 
 impl std::fmt::Debug for Ledger {
@@ -197,7 +202,14 @@ impl Ledger {
             writer: Mutex::new(writer),
             summary: Mutex::new(LedgerSummary::default()),
             write_error,
+            parent: None,
         })
+    }
+
+    /// Also count every record (written here, or absorbed) in `parent`'s totals.
+    pub fn with_parent(mut self, parent: std::sync::Arc<Ledger>) -> Ledger {
+        self.parent = Some(parent);
+        self
     }
 
     pub fn run_id(&self) -> &str {
@@ -220,6 +232,9 @@ impl Ledger {
             }
         }
         self.summary.lock().unwrap_or_else(|p| p.into_inner()).add(&r);
+        if let Some(p) = &self.parent {
+            p.absorb(std::slice::from_ref(&r));
+        }
     }
 
     /// Count records written by an earlier process (a resumed run) in the totals, without
@@ -228,6 +243,10 @@ impl Ledger {
         let mut s = self.summary.lock().unwrap_or_else(|p| p.into_inner());
         for r in records {
             s.add(r);
+        }
+        drop(s);
+        if let Some(p) = &self.parent {
+            p.absorb(records);
         }
     }
 

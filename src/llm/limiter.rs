@@ -1,6 +1,10 @@
 //! Per-model rate limiting: a requests-per-minute and a tokens-per-minute bucket, served in
 //! strict FIFO order, with global pauses (429 `Retry-After`, exhausted headers).
 //!
+//! [`Limiter`] is what the gateway holds for a model: the in-process [`RateLimiter`] below,
+//! or a [`redis::RedisLimiter`] whose buckets live in Redis, so that several processes (the
+//! shards of a run, on one machine or many) stay together under the provider's limit.
+//!
 //! Callers queue a ticket with their token charge; one dispatcher task per model admits the
 //! head of the queue as soon as both buckets hold enough, so a large request is never starved
 //! by small ones behind it (they wait for it). A charge larger than a bucket's capacity is
@@ -11,6 +15,8 @@
 //! minute, so large bursts are refused; and with these numbers no 60-second window ever sees
 //! more than `limit` (burst + refill = limit/60 + 59·limit/60), while the sustained rate is
 //! 98.3 % of the limit.
+
+pub mod redis;
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -270,6 +276,88 @@ async fn dispatch(l: Arc<RateLimiter>) {
                 }
             }
             None => l.changed.notified().await,
+        }
+    }
+}
+
+/// Why a call was not admitted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LimitError {
+    /// The limiter was closed (the gateway is restarting or shutting down).
+    #[error("the rate limiter is closed")]
+    Closed,
+    /// The shared limiter cannot admit calls (Redis unreachable for too long, or another
+    /// process shares the key with other limits).
+    #[error("{0}")]
+    Shared(String),
+}
+
+/// A model's limiter: in this process, or shared through Redis.
+#[derive(Clone)]
+pub enum Limiter {
+    Local(Arc<RateLimiter>),
+    Redis(Arc<redis::RedisLimiter>),
+}
+
+impl Limiter {
+    /// Wait for admission of a call that will use `tokens` tokens.
+    pub async fn acquire(&self, tokens: u64) -> Result<(), LimitError> {
+        match self {
+            Limiter::Local(l) => {
+                if l.acquire(tokens).await {
+                    Ok(())
+                } else {
+                    Err(LimitError::Closed)
+                }
+            }
+            Limiter::Redis(r) => r.acquire(tokens).await,
+        }
+    }
+
+    /// Correct the token bucket once the real usage is known.
+    pub fn settle(&self, charged: u64, actual: u64) {
+        match self {
+            Limiter::Local(l) => l.settle(charged, actual),
+            Limiter::Redis(r) => r.settle(charged, actual),
+        }
+    }
+
+    /// Hold every call of the model until `until` (shared: every process's calls).
+    pub fn pause_until(&self, until: Instant) {
+        match self {
+            Limiter::Local(l) => l.pause_until(until),
+            Limiter::Redis(r) => r.pause_until(until),
+        }
+    }
+
+    /// Adopt the provider's `x-ratelimit-*` view.
+    pub fn resync(&self, remaining_requests: Option<u64>, reset_requests: Option<Duration>, remaining_tokens: Option<u64>, reset_tokens: Option<Duration>) {
+        match self {
+            Limiter::Local(l) => l.resync(remaining_requests, reset_requests, remaining_tokens, reset_tokens),
+            Limiter::Redis(r) => r.resync(remaining_requests, reset_requests, remaining_tokens, reset_tokens),
+        }
+    }
+
+    /// Bucket levels of the local limiter (the shared one does not read Redis for this).
+    pub fn levels(&self) -> (Option<f64>, Option<f64>) {
+        match self {
+            Limiter::Local(l) => l.levels(),
+            Limiter::Redis(_) => (None, None),
+        }
+    }
+
+    /// Calls waiting for admission in this process.
+    pub fn queued(&self) -> usize {
+        match self {
+            Limiter::Local(l) => l.queued(),
+            Limiter::Redis(r) => r.waiting(),
+        }
+    }
+
+    pub fn close(&self) {
+        match self {
+            Limiter::Local(l) => l.close(),
+            Limiter::Redis(r) => r.close(),
         }
     }
 }

@@ -7,4 +7,6 @@ pub mod merge;
 pub mod perceive;
 pub mod run;
 pub mod scripted;
+pub mod session;
+pub mod sweep;
 pub mod vlm;

@@ -8,7 +8,6 @@
 //! <out>/metrics.json      `flexvln score --json` of the submission (same code)
 //! ```
 
-use futures::StreamExt;
 use serde_json::json;
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
@@ -16,17 +15,16 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::actors::episode::EpisodeActor;
-use crate::actors::gateway::{GatewayFactory, LlmGatewayActor};
 use crate::benchmark::objects::ObjectIndex;
 use crate::benchmark::score::{score_entries, ScoreOptions, ScoringContext};
 use crate::benchmark::submission;
 use crate::datadir::DataRoot;
 use crate::llm::cache::ResponseCache;
-use crate::llm::{ExperimentConfig, Gateway, GatewayOptions, Ledger};
+use crate::llm::{ExperimentConfig, Ledger};
 use crate::models::embedding::TextEmbedder;
 use crate::pipeline::config::Ranker;
-use crate::pipeline::episode::{EpisodeRecord, ModelActors, PipelineContext};
+use crate::pipeline::episode::{EpisodeRecord, ModelActors};
+use crate::pipeline::session::{Session, SessionPlan};
 use crate::prompts::PromptSet;
 
 #[derive(Debug, thiserror::Error)]
@@ -86,7 +84,7 @@ pub struct ChaosPlan {
 }
 
 /// Every `plan.every`, make each model actor (and the gateway) panic once.
-fn spawn_chaos(models: ModelActors, plan: ChaosPlan) {
+pub(crate) fn spawn_chaos(models: ModelActors, plan: ChaosPlan) {
     use crate::actors::models::InjectPanic;
     actix::spawn(async move {
         for _ in 0..plan.times {
@@ -206,7 +204,7 @@ pub struct EvalSummary {
 }
 
 /// Total restarts of the model actors and the gateway.
-async fn restarts(m: &ModelActors) -> u32 {
+pub(crate) async fn restarts(m: &ModelActors) -> u32 {
     use crate::actors::models::Restarts;
     let mut n = m.perception.send(Restarts).await.unwrap_or(0)
         + m.ensemble.send(Restarts).await.unwrap_or(0)
@@ -228,24 +226,138 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
     std::fs::rename(&tmp, path).map_err(|e| io(path, e))
 }
 
-fn git_revision() -> Option<String> {
+pub(crate) fn git_revision() -> Option<String> {
     let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).current_dir(env!("CARGO_MANIFEST_DIR")).output().ok()?;
     out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
-/// Run the evaluation. Blocks; runs its own actix system.
+/// Hold `<dir>/.lock` exclusively for as long as the returned file lives (the OS drops it
+/// when the process dies, SIGKILL included).
+pub(crate) fn lock_dir(dir: &Path, what: &str) -> Result<std::fs::File, EvalError> {
+    let p = dir.join(".lock");
+    let f = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&p).map_err(|e| EvalError::Io { path: p.clone(), message: e.to_string() })?;
+    match f.try_lock() {
+        Ok(()) => Ok(f),
+        Err(std::fs::TryLockError::WouldBlock) => Err(EvalError::Selection(format!("{}: another flexvln process is working on this {what}", dir.display()))),
+        Err(std::fs::TryLockError::Error(e)) => Err(EvalError::Io { path: p, message: e.to_string() }),
+    }
+}
+
+/// Run the evaluation. Blocks; runs its own actix system (a [`Session`] of one run).
 pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalError> {
+    let mut shared = SharedData::new(root)?;
+    let run = prepare(&mut shared, opts, None)?;
+    let llm = run.config.llm.clone();
+    let plan = SessionPlan {
+        cache: Arc::new(ResponseCache::new(llm.cache.mode, llm.cache.dir.clone())),
+        spend: run.ledger.clone(),
+        max_usd: opts.max_usd,
+        limit_share: opts.shard.map(|(_, n)| n as u32),
+        concurrency: opts.concurrency.unwrap_or(run.config.run.concurrency).max(1),
+        progress: opts.progress,
+        chaos: opts.chaos,
+        llm,
+    };
+    let mut outcomes = Session::run(&shared, vec![run], plan)?;
+    outcomes.pop().ok_or_else(|| EvalError::Selection("the session returned no run".into()))?
+}
+
+/// A run ready to execute: its directory holds its manifest, the episodes still to run are
+/// chosen, what an earlier process recorded is read back (on `--resume`).
+pub struct PreparedRun {
+    pub name: String,
+    pub out: PathBuf,
+    pub config: ExperimentConfig,
+    pub scoring: Arc<ScoringContext>,
+    pub objects: Arc<ObjectIndex>,
+    pub precomputed: Option<Arc<crate::agent::flexvln::precomputed::PrecomputedObservations>>,
+    pub embedder: Option<crate::actors::models::EmbedderFactory>,
+    /// The episodes to run now (finished ones left out on resume).
+    pub episodes: Vec<crate::benchmark::Episode>,
+    /// Records kept from earlier processes.
+    pub previous: Vec<EpisodeRecord>,
+    pub ledger: Arc<Ledger>,
+    /// Overrides the config's `llm.max_usd` for this run.
+    pub max_usd: Option<f64>,
+    pub episodes_path: PathBuf,
+    pub episodes_file: std::fs::File,
+    pub started: std::time::Instant,
+    /// Held while the run executes: no second process works on this directory meanwhile.
+    _lock: std::fs::File,
+    /// Position of each episode id in the split (for the progress line's SR).
+    index: HashMap<String, usize>,
+}
+
+/// What the runs of a session load once: prompts, splits with their graphs and objects, the
+/// embedding model.
+pub struct SharedData {
+    pub root: DataRoot,
+    pub prompts: PromptSet,
+    scoring: HashMap<(crate::benchmark::DatasetKind, String), Arc<ScoringContext>>,
+    bboxes: Option<Arc<ObjectIndex>>,
+    embedder: Option<crate::actors::models::EmbedderFactory>,
+}
+
+impl SharedData {
+    pub fn new(root: &DataRoot) -> Result<SharedData, EvalError> {
+        Ok(SharedData { root: root.clone(), prompts: PromptSet::load(&PromptSet::default_dir())?, scoring: HashMap::new(), bboxes: None, embedder: None })
+    }
+
+    pub fn scoring(&mut self, kind: crate::benchmark::DatasetKind, split: &str) -> Result<Arc<ScoringContext>, EvalError> {
+        if let Some(s) = self.scoring.get(&(kind, split.to_string())) {
+            return Ok(s.clone());
+        }
+        let s = Arc::new(ScoringContext::load(&self.root, kind, split)?);
+        self.scoring.insert((kind, split.to_string()), s.clone());
+        Ok(s)
+    }
+
+    fn objects(&mut self, scoring: &ScoringContext) -> Result<Arc<ObjectIndex>, EvalError> {
+        if let Some(o) = &scoring.objects {
+            return Ok(o.clone());
+        }
+        if self.bboxes.is_none() {
+            self.bboxes = Some(Arc::new(ObjectIndex::load(&self.root.reverie_bboxes())?));
+        }
+        Ok(self.bboxes.clone().unwrap_or_default())
+    }
+
+    fn embedder(&mut self) -> Result<crate::actors::models::EmbedderFactory, EvalError> {
+        if let Some(e) = &self.embedder {
+            return Ok(e.clone());
+        }
+        // Load once here so that a missing model is an error before any episode runs;
+        // the actor reuses it, and reloads only after a crash.
+        let first = Arc::new(TextEmbedder::load(&TextEmbedder::default_dir()).map_err(|e| EvalError::Embedding(e.to_string()))?);
+        let f: crate::actors::models::EmbedderFactory = Arc::new(move || Ok(first.clone()));
+        self.embedder = Some(f.clone());
+        Ok(f)
+    }
+}
+
+/// Check, before anything runs, that every shared (Redis) limiter the config names is
+/// reachable and agrees with the other processes' limits.
+pub fn check_limiters(llm: &crate::llm::LlmConfig) -> Result<(), EvalError> {
+    for (key, m) in &llm.models {
+        if m.limiter.backend == crate::llm::config::LimiterBackend::Redis {
+            crate::llm::limiter::redis::check(key, m, m.rpm, m.tpm).map_err(|e| EvalError::Llm(crate::llm::LlmError::Config(e)))?;
+        }
+    }
+    Ok(())
+}
+
+/// Load and check the experiment, choose the episodes, write the manifest, read back what
+/// an earlier process recorded (`opts.resume`). `parent` is the session's ledger when the run
+/// is one of several.
+pub fn prepare(shared: &mut SharedData, opts: &EvalOptions, parent: Option<Arc<Ledger>>) -> Result<PreparedRun, EvalError> {
     let started = std::time::Instant::now();
     let config = ExperimentConfig::load(&opts.config)?;
     config.check_roles(&opts.config)?;
     let config_text = std::fs::read(&opts.config).map_err(|e| io(&opts.config, e))?;
-    let prompts = PromptSet::load(&PromptSet::default_dir())?;
+    let prompts = shared.prompts.clone();
     let kind = config.run.dataset.kind();
-    let scoring = ScoringContext::load(root, kind, &config.run.split)?;
-    let objects = match &scoring.objects {
-        Some(o) => o.clone(),
-        None => Arc::new(ObjectIndex::load(&root.reverie_bboxes())?),
-    };
+    let scoring = shared.scoring(kind, &config.run.split)?;
+    let objects = shared.objects(&scoring)?;
     // Episode selection.
     let mut episodes = config.run.subset.select(&scoring.episodes, config.run.seed);
     if let Some(ids) = &opts.episodes {
@@ -266,13 +378,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         }
         episodes = episodes.into_iter().enumerate().filter(|(i, _)| i % count == index).map(|(_, e)| e).collect();
     }
-    let embedder: Option<crate::actors::models::EmbedderFactory> = match (config.locator.ranker, kind) {
-        (Ranker::Minilm, crate::benchmark::DatasetKind::Reverie) => {
-            // Load once here so that a missing model is an error before any episode runs;
-            // the actor reuses it, and reloads only after a crash.
-            let first = Arc::new(TextEmbedder::load(&TextEmbedder::default_dir()).map_err(|e| EvalError::Embedding(e.to_string()))?);
-            Some(Arc::new(move || Ok(first.clone())))
-        }
+    let embedder = match (config.locator.ranker, kind) {
+        (Ranker::Minilm, crate::benchmark::DatasetKind::Reverie) => Some(shared.embedder()?),
         _ => None,
     };
     let precomputed = match (&config.perception.source, &config.perception.file) {
@@ -283,7 +390,9 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         }
         _ => None,
     };
+    check_limiters(&config.llm)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
+    let lock = lock_dir(&opts.out, "run")?;
     let mut manifest = json!({
         "config_file": opts.config.display().to_string(),
         "config_sha256": hex::encode(Sha256::digest(&config_text)),
@@ -343,110 +452,78 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     } else {
         Vec::new()
     };
-    let ledger = Arc::new(Ledger::open(opts.out.file_name().and_then(|n| n.to_str()).unwrap_or("run"), Some(&ledger_path))?);
+    let name = opts.out.file_name().and_then(|n| n.to_str()).unwrap_or("run").to_string();
+    let mut ledger = Ledger::open(name.clone(), Some(&ledger_path))?;
+    if let Some(p) = parent {
+        ledger = ledger.with_parent(p);
+    }
+    let ledger = Arc::new(ledger);
     ledger.absorb(&earlier_calls);
-    let cache = Arc::new(ResponseCache::new(config.llm.cache.mode, config.llm.cache.dir.clone()));
-    let mut episodes_file = std::fs::OpenOptions::new().create(true).append(true).open(&episodes_path).map_err(|e| io(&episodes_path, e))?;
-    let concurrency = opts.concurrency.unwrap_or(config.run.concurrency).max(1);
-    let total = episodes.len();
-    let bar = if opts.progress { indicatif::ProgressBar::new(total as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} episodes {msg} [{elapsed_precise}]").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    let graphs: Arc<HashMap<_, _>> = Arc::new(scoring.graphs.clone());
-    let llm_cfg = config.llm.clone();
-    let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-    let gw_opts = GatewayOptions { max_usd: opts.max_usd, in_flight: Some(in_flight.clone()) };
-    // Per-episode success as records arrive, for the progress line (same metric code).
-    let by_id: HashMap<String, crate::benchmark::Episode> = scoring.episodes.iter().map(|e| (e.instr_id.clone(), e.clone())).collect();
-    let success = |rec: &EpisodeRecord| -> Option<bool> {
-        let ep = by_id.get(&rec.instr_id)?;
+    let episodes_file = std::fs::OpenOptions::new().create(true).append(true).open(&episodes_path).map_err(|e| io(&episodes_path, e))?;
+    let index = scoring.episodes.iter().enumerate().map(|(i, e)| (e.instr_id.clone(), i)).collect();
+    Ok(PreparedRun {
+        name,
+        out: opts.out.clone(),
+        max_usd: None,
+        config,
+        scoring,
+        objects,
+        precomputed,
+        embedder,
+        episodes,
+        previous,
+        ledger,
+        episodes_path,
+        episodes_file,
+        started,
+        _lock: lock,
+        index,
+    })
+}
+
+impl PreparedRun {
+    /// Whether an episode's record scores as a success (for the progress line; the same
+    /// metric code as `score`).
+    pub(crate) fn success(&self, rec: &EpisodeRecord) -> Option<bool> {
+        let scoring = &self.scoring;
+        let ep = scoring.episodes.get(*self.index.get(&rec.instr_id)?)?;
         let g = scoring.graphs.get(&ep.scan)?;
         let mut path: Vec<_> = rec.trajectory.iter().filter_map(|s| g.ix(&s.viewpoint)).collect();
         path.dedup();
         let outcome = crate::benchmark::metrics::Outcome { path: &path, pred_obj_id: rec.pred_obj_id.as_deref(), obj_heading: None, obj_elevation: None };
         crate::benchmark::metrics::evaluate(g, scoring.objects.as_deref(), ep, &outcome).ok()?.sr.map(|sr| sr > 0.5)
-    };
-    let (records, model_restarts): (Vec<EpisodeRecord>, u32) = actix::System::new().block_on(async {
-        let l = ledger.clone();
-        let factory: GatewayFactory = Arc::new(move || Gateway::build(&llm_cfg, cache.clone(), l.clone(), &gw_opts));
-        let gateway = LlmGatewayActor::start_supervised(factory);
-        let models = ModelActors::start(gateway, graphs.clone(), objects.clone(), precomputed, embedder);
-        if let Some(plan) = &opts.chaos {
-            spawn_chaos(models.clone(), *plan);
-        }
-        let ctx = Arc::new(PipelineContext::new(config.clone(), prompts.clone(), graphs, objects.clone(), models.clone()));
-        // After a fatal error (budget, quota, key, model) no new episode starts; those in
-        // flight finish and are recorded.
-        let halted = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let mut stream = futures::stream::iter(episodes.clone())
-            .map(|ep| {
-                let ctx = ctx.clone();
-                let halted = halted.clone();
-                async move {
-                    if halted.load(std::sync::atomic::Ordering::SeqCst) {
-                        return None;
-                    }
-                    let fallback = ep.instr_id.clone();
-                    Some(EpisodeActor::run(ctx, ep).await.map_err(|_| fallback))
-                }
-            })
-            .buffer_unordered(concurrency);
-        let mut out = Vec::with_capacity(total);
-        let (mut successes, mut scored) = (0usize, 0usize);
-        while let Some(r) = stream.next().await {
-            let Some(r) = r else { continue };
-            let mut rec = match r {
-                Ok(rec) => rec,
-                Err(id) => {
-                    tracing::error!(episode = %id, "episode actor ended without a record");
-                    continue;
-                }
-            };
-            if rec.end_reason == "fatal" && !halted.swap(true, std::sync::atomic::Ordering::SeqCst) {
-                tracing::error!("stopping the run: {}", rec.error.as_deref().unwrap_or("fatal error"));
-            }
-            if let Some(t) = ledger.episode_totals(&rec.instr_id) {
-                rec.llm_calls = t.calls;
-                rec.tokens = t.total_tokens();
-                rec.cost_usd = t.cost_usd;
-            }
-            if let Ok(line) = serde_json::to_string(&rec) {
-                if writeln!(episodes_file, "{line}").and_then(|_| episodes_file.sync_data()).is_err() {
-                    tracing::error!(path = %episodes_path.display(), "cannot append to episodes.jsonl");
-                }
-            }
-            if let Some(ok) = success(&rec) {
-                scored += 1;
-                successes += usize::from(ok);
-            }
-            let t = ledger.summary().total;
-            let sr = if scored > 0 { 100.0 * successes as f64 / scored as f64 } else { 0.0 };
-            bar.set_message(format!(
-                "SR {sr:.1}% | {} calls, {} tokens, ${:.4}, {} in flight",
-                t.calls,
-                t.total_tokens(),
-                t.cost_usd,
-                in_flight.load(std::sync::atomic::Ordering::Relaxed)
-            ));
-            bar.inc(1);
-            out.push(rec);
-        }
-        (out, restarts(&models).await)
-    });
-    if model_restarts > 0 {
-        tracing::warn!(model_restarts, "model actors were restarted during the run");
     }
-    bar.finish_and_clear();
-    ledger.flush()?;
-    // Submission in split order, metrics by the scorer.
-    let mut sorted = previous;
-    sorted.extend(records.iter().cloned());
-    let oracle = config.perception.source != crate::pipeline::config::PerceptionSource::Precomputed;
-    let metrics = write_results(&scoring, &mut sorted, oracle, &opts.out)?;
-    let mut end_reasons = std::collections::BTreeMap::new();
-    for r in &sorted {
-        *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
+
+    /// Append a finished episode's record (with its calls, tokens and cost from the ledger)
+    /// to `episodes.jsonl`, fsynced.
+    pub(crate) fn append(&mut self, rec: &mut EpisodeRecord) {
+        if let Some(t) = self.ledger.episode_totals(&rec.instr_id) {
+            rec.llm_calls = t.calls;
+            rec.tokens = t.total_tokens();
+            rec.cost_usd = t.cost_usd;
+        }
+        if let Ok(line) = serde_json::to_string(&rec) {
+            if writeln!(self.episodes_file, "{line}").and_then(|_| self.episodes_file.sync_data()).is_err() {
+                tracing::error!(path = %self.episodes_path.display(), "cannot append to episodes.jsonl");
+            }
+        }
     }
-    Ok(EvalSummary { out: opts.out.clone(), episodes: sorted.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts })
+
+    /// Write the submission and metrics over every record (earlier and new).
+    pub fn finish(self, records: Vec<EpisodeRecord>, model_restarts: u32) -> Result<EvalSummary, EvalError> {
+        if model_restarts > 0 {
+            tracing::warn!(run = %self.name, model_restarts, "model actors were restarted during the run");
+        }
+        self.ledger.flush()?;
+        // Submission in split order, metrics by the scorer.
+        let mut sorted = self.previous;
+        sorted.extend(records);
+        let oracle = self.config.perception.source != crate::pipeline::config::PerceptionSource::Precomputed;
+        let metrics = write_results(&self.scoring, &mut sorted, oracle, &self.out)?;
+        let mut end_reasons = std::collections::BTreeMap::new();
+        for r in &sorted {
+            *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
+        }
+        Ok(EvalSummary { out: self.out, episodes: sorted.len(), metrics, ledger: self.ledger.summary(), end_reasons, wall_s: self.started.elapsed().as_secs_f64(), model_restarts })
+    }
 }
