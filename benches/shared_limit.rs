@@ -1,12 +1,12 @@
 //! Three `flexvln llm bench` processes against one provider limit of 600 rpm (the loopback
 //! mock, in this process, enforcing it over a sliding 60-second window with 429s), with
-//! uneven work (300, 100 and 100 requests, as shards of different sizes get):
+//! uneven work (450, 150 and 150 requests, as shards of different sizes get):
 //!
 //! 1. static split: each process limits itself to 200 rpm;
 //! 2. shared: one Redis limiter of 600 rpm for all three (a `redis-server` started here).
 //!
-//! Prints, for each: wall time, combined rate over the whole run, the most requests the
-//! provider saw in any 60-second window, and the 429s.
+//! Prints, for each: wall time, the combined rate after the first second's burst, the most
+//! requests the provider saw in any 60-second window, and the 429s.
 //!
 //! Run: `cargo bench --bench shared_limit` (needs `redis-server` on PATH).
 
@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use flexvln::llm::mock::{MockConfig, MockServer, Responder};
 
 const RPM: u32 = 600;
-const WORK: [usize; 3] = [300, 100, 100];
+const WORK: [usize; 3] = [450, 150, 150];
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
@@ -60,10 +60,12 @@ fn scenario(name: &str, server: &MockServer, configs: [&std::path::Path; 3]) {
     at.sort();
     let span = at.last().unwrap().duration_since(at[0]).as_secs_f64();
     let most = max_in_window(&at, Duration::from_secs(60));
+    // The buckets start full (one second's worth), then refill at the limit's pace.
+    let burst = f64::from(RPM) / 60.0;
+    let sustained = (ok as f64 - burst) / span * 60.0;
     println!(
-        "{name}: {ok} calls ok in {wall:.1} s wall ({span:.1} s first to last request): {:.0} rpm combined against {RPM} rpm ({:.3}); most in any 60 s window: {most} (limit {RPM}); 429s: {rate_limited}",
-        (ok as f64) / span * 60.0,
-        (ok as f64) / span * 60.0 / f64::from(RPM)
+        "{name}: {ok} calls ok in {wall:.1} s wall; {sustained:.0} rpm combined after the first second's burst ({:.3} of {RPM}); most in any 60 s window: {most} (limit {RPM}); 429s: {rate_limited}",
+        sustained / f64::from(RPM)
     );
 }
 

@@ -71,7 +71,7 @@ use std::sync::Arc;
 use crate::datadir::DataRoot;
 use crate::llm::cache::ResponseCache;
 use crate::llm::{ExperimentConfig, Ledger, LedgerSummary, LlmConfig};
-use crate::pipeline::run::{prepare, read_episode_records, read_manifest, write_atomic, EvalError, EvalOptions, SharedData};
+use crate::pipeline::run::{prepare, read_manifest, write_atomic, EvalError, EvalOptions, SharedData};
 use crate::pipeline::session::{union_models, Session, SessionPlan};
 
 #[derive(Debug, thiserror::Error)]
@@ -454,7 +454,15 @@ fn state_of(dir: &Path) -> Result<(RunState, usize, usize), SweepError> {
     }
     let m = read_manifest(dir)?;
     let selected: BTreeSet<String> = m["episodes"].as_array().into_iter().flatten().filter_map(|v| v.as_str().map(str::to_string)).collect();
-    let done: BTreeSet<String> = read_episode_records(&dir.join("episodes.jsonl"))?.into_iter().filter(|r| r.end_reason != "fatal").map(|r| r.instr_id).collect();
+    // Read only (a dry run writes nothing): a torn last line is skipped here and cut by the
+    // run's resume.
+    let text = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap_or_default();
+    let done: BTreeSet<String> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<crate::pipeline::episode::EpisodeRecord>(l).ok())
+        .filter(|r| r.end_reason != "fatal")
+        .map(|r| r.instr_id)
+        .collect();
     let n = selected.intersection(&done).count();
     let state = if n == selected.len() && dir.join("metrics.json").is_file() { RunState::Done } else { RunState::Partial };
     Ok((state, n, selected.len()))

@@ -174,7 +174,7 @@ pub fn check(key: &str, cfg: &ModelConfig, rpm: Option<u32>, tpm: Option<u64>) -
         let (mine_r, mine_t) = (rpm.unwrap_or(0).to_string(), tpm.unwrap_or(0).to_string());
         if *r != mine_r || *t != mine_t {
             return Err(format!(
-                "{field}: another process shares Redis key `{}` with rpm={r} tpm={t}, this config says rpm={mine_r} tpm={mine_t} (0: none); give every process the same limits, or another key",
+                "{field}: another process shares Redis key `{}` with rpm={r} tpm={t}, this config says rpm={mine_r} tpm={mine_t} (0: none); give every process the same limits, or another key (the stored state expires 2 minutes after its last use)",
                 state_key(cfg)
             ));
         }
