@@ -15,3 +15,5 @@ mod embedding;
 mod pipeline;
 mod followers;
 mod report;
+mod sweep;
+mod rate_limits;
