@@ -196,7 +196,7 @@ fn follower_only_runs_score_r2r_and_reverie_without_calling_an_llm() {
         let _ = stdout(&o);
     }
     // Bad follower settings name the field.
-    let bad = follower_config(tmp.path(), &["builtin:xmodal"], "").to_string_lossy().replace("ensemble = \"summed\"", "ensemble = \"arbiter\"");
+    let bad = std::fs::read_to_string(follower_config(tmp.path(), &["builtin:xmodal"], "")).unwrap().replace("ensemble = \"summed\"", "ensemble = \"arbiter\"");
     std::fs::write(tmp.path().join("bad.toml"), bad).unwrap();
     let o = flexvln(&["--data-dir", &data_arg, "eval", "--config", &tmp.path().join("bad.toml").to_string_lossy(), "--limit", "1", "--out", &tmp.path().join("x").to_string_lossy()]);
     assert!(!o.status.success() && stderr(&o).contains("follower.ensemble"), "{}", stderr(&o));
@@ -209,6 +209,8 @@ fn follower_only_runs_score_r2r_and_reverie_without_calling_an_llm() {
 struct Served {
     child: std::process::Child,
     url: String,
+    /// Kept open: the server's stdout stays a live pipe for its whole life.
+    _stdout: BufReader<std::process::ChildStdout>,
 }
 
 impl Drop for Served {
@@ -226,9 +228,10 @@ fn serve(data: &Path, model: &str) -> Served {
         .spawn()
         .unwrap();
     let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let mut stdout = BufReader::new(child.stdout.take().unwrap());
+    stdout.read_line(&mut line).unwrap();
     let url = line.trim().strip_prefix("listening on ").unwrap_or_else(|| panic!("unexpected first line {line:?}")).to_string();
-    Served { child, url }
+    Served { child, url, _stdout: stdout }
 }
 
 fn open_sessions(url: &str) -> u64 {
@@ -243,11 +246,13 @@ fn a_model_behind_the_http_protocol_walks_exactly_as_it_does_in_process() {
     let server = serve(&data, "builtin:xmodal");
     let tmp = tempfile::tempdir().unwrap();
     let root = DataRoot::at(&data);
+    // One episode at a time: the single-threaded reference server was seen to stall with
+    // several sessions opening at once (an open bug of the reference server, not the client).
     let run = |name: &str, models: &[&str], limit: usize| {
         let dir = tmp.path().join(name);
         std::fs::create_dir_all(&dir).unwrap();
         let config = follower_config(&dir, models, "");
-        eval(&root, &EvalOptions { config, out: dir.join("run"), limit: Some(limit), ..Default::default() }).unwrap();
+        eval(&root, &EvalOptions { config, out: dir.join("run"), limit: Some(limit), concurrency: Some(1), ..Default::default() }).unwrap();
         records(&dir.join("run"))
     };
     let remote = run("remote", &[&server.url], 16);

@@ -130,9 +130,10 @@ impl HttpFollowerClient {
             let mut req = self.client.request(method.clone(), &url);
             req = match body {
                 Some(b) => req.json(b),
-                // An explicit empty body (`Content-Length: 0`): some servers otherwise wait
-                // for a body on DELETE.
-                None => req.body(Vec::new()),
+                // DELETE carries `{}` with its length: without a Content-Length, some servers
+                // (tiny_http among them) read the body to the end of a kept-alive connection
+                // and so swallow the next request sent on it.
+                None => req.json(&serde_json::json!({})),
             };
             match req.send().await {
                 Ok(resp) => {
