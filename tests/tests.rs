@@ -15,3 +15,7 @@ mod embedding;
 mod pipeline;
 mod structured;
 mod engine;
+mod followers;
+mod report;
+mod sweep;
+mod rate_limits;

@@ -10,10 +10,9 @@
 //! ```
 //!
 //! Local engines (`spawn = true` models) are started before the first episode and stopped
-//! when the run ends; a crash of one during the run is recovered by its supervisor (see
+//! when the session ends; a crash of one during the run is recovered by its supervisor (see
 //! [`crate::llm::engine`]).
 
-use futures::StreamExt;
 use serde_json::json;
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
@@ -21,17 +20,16 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::actors::episode::EpisodeActor;
-use crate::actors::gateway::{GatewayFactory, LlmGatewayActor};
 use crate::benchmark::objects::ObjectIndex;
 use crate::benchmark::score::{score_entries, ScoreOptions, ScoringContext};
 use crate::benchmark::submission;
 use crate::datadir::DataRoot;
 use crate::llm::cache::ResponseCache;
-use crate::llm::{ExperimentConfig, Gateway, GatewayOptions, Ledger};
+use crate::llm::{ExperimentConfig, Ledger};
 use crate::models::embedding::TextEmbedder;
 use crate::pipeline::config::Ranker;
-use crate::pipeline::episode::{EpisodeRecord, ModelActors, PipelineContext};
+use crate::pipeline::episode::{EpisodeRecord, ModelActors};
+use crate::pipeline::session::{Session, SessionPlan};
 use crate::prompts::PromptSet;
 
 #[derive(Debug, thiserror::Error)]
@@ -93,14 +91,14 @@ pub struct ChaosPlan {
 }
 
 /// Every `plan.every`, make each model actor (and the gateway) panic once.
-fn spawn_chaos(models: ModelActors, plan: ChaosPlan) {
+pub(crate) fn spawn_chaos(models: ModelActors, plan: ChaosPlan) {
     use crate::actors::models::InjectPanic;
     actix::spawn(async move {
         for _ in 0..plan.times {
             tokio::time::sleep(plan.every).await;
             models.perception.do_send(InjectPanic);
             for f in &models.followers {
-                f.do_send(InjectPanic);
+                f.inject_panic();
             }
             models.ensemble.do_send(InjectPanic);
             models.planner.do_send(InjectPanic);
@@ -138,36 +136,54 @@ pub fn read_episode_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(e) => return Err(io(path, e)),
     };
-    let mut out = Vec::new();
-    let mut good_len = 0;
-    let mut offset = 0;
-    let lines: Vec<&str> = text.split_inclusive('\n').collect();
-    for (i, line) in lines.iter().enumerate() {
-        offset += line.len();
-        if line.trim().is_empty() {
-            good_len = offset;
-            continue;
-        }
-        match serde_json::from_str::<EpisodeRecord>(line.trim_end()) {
-            Ok(r) => {
-                out.push(r);
-                good_len = offset;
-            }
-            Err(_) if i + 1 == lines.len() => {
-                tracing::warn!(path = %path.display(), "dropping a torn last line of episodes.jsonl");
-            }
-            Err(e) => return Err(io(path, format!("line {}: not an episode record: {e}", i + 1))),
-        }
+    let parsed = parse_episode_records(path, &text)?;
+    if parsed.torn_line.is_some() {
+        tracing::warn!(path = %path.display(), "dropping a torn last line of episodes.jsonl");
     }
-    if good_len < text.len() {
+    if parsed.whole_len < text.len() {
         let f = std::fs::OpenOptions::new().write(true).open(path).map_err(|e| io(path, e))?;
-        f.set_len(good_len as u64).map_err(|e| io(path, e))?;
+        f.set_len(parsed.whole_len as u64).map_err(|e| io(path, e))?;
     } else if !text.is_empty() && !text.ends_with('\n') {
         // A complete last record without its newline: end the line before appending more.
         let mut f = std::fs::OpenOptions::new().append(true).open(path).map_err(|e| io(path, e))?;
         f.write_all(b"\n").map_err(|e| io(path, e))?;
     }
-    Ok(out)
+    Ok(parsed.records)
+}
+
+/// What [`parse_episode_records`] found in the text of an `episodes.jsonl`.
+#[derive(Debug, Clone)]
+pub struct ParsedRecords {
+    pub records: Vec<EpisodeRecord>,
+    /// Bytes of the text that hold whole records (less than its length after a torn line).
+    pub whole_len: usize,
+    /// The 1-based number of a torn last line (a crash or a write in progress), left out.
+    pub torn_line: Option<usize>,
+}
+
+/// Parse the text of `episodes.jsonl` without touching the file (readers of a run still in
+/// progress must not). An unparseable last line is torn and left out; a bad line before it
+/// is an error naming the line.
+pub fn parse_episode_records(path: &Path, text: &str) -> Result<ParsedRecords, EvalError> {
+    let mut records = Vec::new();
+    let (mut whole_len, mut offset, mut torn_line) = (0, 0, None);
+    let lines: Vec<&str> = text.split_inclusive('\n').collect();
+    for (i, line) in lines.iter().enumerate() {
+        offset += line.len();
+        if line.trim().is_empty() {
+            whole_len = offset;
+            continue;
+        }
+        match serde_json::from_str::<EpisodeRecord>(line.trim_end()) {
+            Ok(r) => {
+                records.push(r);
+                whole_len = offset;
+            }
+            Err(_) if i + 1 == lines.len() => torn_line = Some(i + 1),
+            Err(e) => return Err(io(path, format!("line {}: not an episode record: {e}", i + 1))),
+        }
+    }
+    Ok(ParsedRecords { records, whole_len, torn_line })
 }
 
 /// Put `records` in split order and write `submission.json` and `metrics.json` (the
@@ -176,14 +192,7 @@ pub fn read_episode_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError
 pub(crate) fn write_results(scoring: &ScoringContext, records: &mut [EpisodeRecord], oracle: bool, out: &Path) -> Result<serde_json::Value, EvalError> {
     let order: HashMap<&str, usize> = scoring.episodes.iter().enumerate().map(|(i, e)| (e.instr_id.as_str(), i)).collect();
     records.sort_by_key(|r| order.get(r.instr_id.as_str()).copied().unwrap_or(usize::MAX));
-    let mut entries: Vec<_> = records.iter().map(EpisodeRecord::entry).collect();
-    // REVERIE scores grounding only when every entry names an object: an episode that ended
-    // before locating anything names none (-1).
-    if entries.iter().any(|e| e.pred_obj_id.is_some()) {
-        for e in &mut entries {
-            e.pred_obj_id.get_or_insert_with(|| "-1".to_string());
-        }
-    }
+    let entries = submission_entries(records);
     let sub = submission::to_json(scoring.dataset, &entries);
     write_atomic(&out.join("submission.json"), serde_json::to_vec(&sub).unwrap_or_default().as_slice())?;
     let opts = ScoreOptions { expand: false, allow_missing: entries.len() < scoring.episodes.len() };
@@ -194,6 +203,19 @@ pub(crate) fn write_results(scoring: &ScoringContext, records: &mut [EpisodeReco
     }
     write_atomic(&out.join("metrics.json"), serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice())?;
     Ok(metrics)
+}
+
+/// The submission entries of `records`, in their order, as a run scores them.
+pub fn submission_entries(records: &[EpisodeRecord]) -> Vec<crate::benchmark::submission::Entry> {
+    let mut entries: Vec<_> = records.iter().map(EpisodeRecord::entry).collect();
+    // REVERIE scores grounding only when every entry names an object: an episode that ended
+    // before locating anything names none (-1).
+    if entries.iter().any(|e| e.pred_obj_id.is_some()) {
+        for e in &mut entries {
+            e.pred_obj_id.get_or_insert_with(|| "-1".to_string());
+        }
+    }
+    entries
 }
 
 /// What `metrics.json` says when perception used ground-truth annotations.
@@ -210,7 +232,7 @@ pub struct EvalSummary {
     pub wall_s: f64,
     /// Restarts of the supervised model actors and the gateway during the run.
     pub model_restarts: u32,
-    /// Crashes of local engines recovered during the run.
+    /// Crashes of local engines recovered during the session.
     pub engine_restarts: u32,
     /// Mean seconds per episode of the episodes run now (from start to record).
     pub mean_episode_s: f64,
@@ -219,14 +241,14 @@ pub struct EvalSummary {
 }
 
 /// Total restarts of the model actors and the gateway.
-async fn restarts(m: &ModelActors) -> u32 {
+pub(crate) async fn restarts(m: &ModelActors) -> u32 {
     use crate::actors::models::Restarts;
     let mut n = m.perception.send(Restarts).await.unwrap_or(0)
         + m.ensemble.send(Restarts).await.unwrap_or(0)
         + m.planner.send(Restarts).await.unwrap_or(0)
         + m.verifier.send(Restarts).await.unwrap_or(0);
     for f in &m.followers {
-        n += f.send(Restarts).await.unwrap_or(0);
+        n += f.restarts().await;
     }
     if let Some(l) = &m.locator {
         n += l.send(Restarts).await.unwrap_or(0);
@@ -241,24 +263,142 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
     std::fs::rename(&tmp, path).map_err(|e| io(path, e))
 }
 
-fn git_revision() -> Option<String> {
+pub(crate) fn git_revision() -> Option<String> {
     let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).current_dir(env!("CARGO_MANIFEST_DIR")).output().ok()?;
     out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
-/// Run the evaluation. Blocks; runs its own actix system.
+/// Hold `<dir>/.lock` exclusively for as long as the returned file lives (the OS drops it
+/// when the process dies, SIGKILL included).
+pub(crate) fn lock_dir(dir: &Path, what: &str) -> Result<std::fs::File, EvalError> {
+    let p = dir.join(".lock");
+    let f = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&p).map_err(|e| EvalError::Io { path: p.clone(), message: e.to_string() })?;
+    match f.try_lock() {
+        Ok(()) => Ok(f),
+        Err(std::fs::TryLockError::WouldBlock) => Err(EvalError::Selection(format!("{}: another flexvln process is working on this {what}", dir.display()))),
+        Err(std::fs::TryLockError::Error(e)) => Err(EvalError::Io { path: p, message: e.to_string() }),
+    }
+}
+
+/// Run the evaluation. Blocks; runs its own actix system (a [`Session`] of one run).
 pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalError> {
+    let mut shared = SharedData::new(root)?;
+    let run = prepare(&mut shared, opts, None)?;
+    let llm = run.config.llm.clone();
+    let plan = SessionPlan {
+        cache: Arc::new(ResponseCache::new(llm.cache.mode, llm.cache.dir.clone())),
+        spend: run.ledger.clone(),
+        max_usd: opts.max_usd,
+        limit_share: opts.shard.map(|(_, n)| n as u32),
+        concurrency: opts.concurrency.unwrap_or(run.config.run.concurrency).max(1),
+        progress: opts.progress,
+        chaos: opts.chaos,
+        llm,
+    };
+    let mut outcomes = Session::run(&shared, vec![run], plan)?;
+    outcomes.pop().ok_or_else(|| EvalError::Selection("the session returned no run".into()))?
+}
+
+/// A run ready to execute: its directory holds its manifest, the episodes still to run are
+/// chosen, what an earlier process recorded is read back (on `--resume`).
+pub struct PreparedRun {
+    pub name: String,
+    pub out: PathBuf,
+    pub config: ExperimentConfig,
+    pub scoring: Arc<ScoringContext>,
+    pub objects: Arc<ObjectIndex>,
+    pub precomputed: Option<Arc<crate::agent::flexvln::precomputed::PrecomputedObservations>>,
+    pub embedder: Option<crate::actors::models::EmbedderFactory>,
+    /// What the trained followers read (objects by heading, house regions), when any runs.
+    pub follower_world: Option<Arc<crate::follower::world::FollowerWorld>>,
+    /// The experiment file (relative `onnx:` follower paths start from its directory).
+    pub config_path: PathBuf,
+    /// The episodes to run now (finished ones left out on resume).
+    pub episodes: Vec<crate::benchmark::Episode>,
+    /// Records kept from earlier processes.
+    pub previous: Vec<EpisodeRecord>,
+    pub ledger: Arc<Ledger>,
+    /// Overrides the config's `llm.max_usd` for this run.
+    pub max_usd: Option<f64>,
+    pub episodes_path: PathBuf,
+    pub episodes_file: std::fs::File,
+    pub started: std::time::Instant,
+    /// Held while the run executes: no second process works on this directory meanwhile.
+    _lock: std::fs::File,
+    /// Position of each episode id in the split (for the progress line's SR).
+    index: HashMap<String, usize>,
+}
+
+/// What the runs of a session load once: prompts, splits with their graphs and objects, the
+/// embedding model.
+pub struct SharedData {
+    pub root: DataRoot,
+    pub prompts: PromptSet,
+    scoring: HashMap<(crate::benchmark::DatasetKind, String), Arc<ScoringContext>>,
+    bboxes: Option<Arc<ObjectIndex>>,
+    embedder: Option<crate::actors::models::EmbedderFactory>,
+}
+
+impl SharedData {
+    pub fn new(root: &DataRoot) -> Result<SharedData, EvalError> {
+        Ok(SharedData { root: root.clone(), prompts: PromptSet::load(&PromptSet::default_dir())?, scoring: HashMap::new(), bboxes: None, embedder: None })
+    }
+
+    pub fn scoring(&mut self, kind: crate::benchmark::DatasetKind, split: &str) -> Result<Arc<ScoringContext>, EvalError> {
+        if let Some(s) = self.scoring.get(&(kind, split.to_string())) {
+            return Ok(s.clone());
+        }
+        let s = Arc::new(ScoringContext::load(&self.root, kind, split)?);
+        self.scoring.insert((kind, split.to_string()), s.clone());
+        Ok(s)
+    }
+
+    fn objects(&mut self, scoring: &ScoringContext) -> Result<Arc<ObjectIndex>, EvalError> {
+        if let Some(o) = &scoring.objects {
+            return Ok(o.clone());
+        }
+        if self.bboxes.is_none() {
+            self.bboxes = Some(Arc::new(ObjectIndex::load(&self.root.reverie_bboxes())?));
+        }
+        Ok(self.bboxes.clone().unwrap_or_default())
+    }
+
+    fn embedder(&mut self) -> Result<crate::actors::models::EmbedderFactory, EvalError> {
+        if let Some(e) = &self.embedder {
+            return Ok(e.clone());
+        }
+        // Load once here so that a missing model is an error before any episode runs;
+        // the actor reuses it, and reloads only after a crash.
+        let first = Arc::new(TextEmbedder::load(&TextEmbedder::default_dir()).map_err(|e| EvalError::Embedding(e.to_string()))?);
+        let f: crate::actors::models::EmbedderFactory = Arc::new(move || Ok(first.clone()));
+        self.embedder = Some(f.clone());
+        Ok(f)
+    }
+}
+
+/// Check, before anything runs, that every shared (Redis) limiter the config names is
+/// reachable and agrees with the other processes' limits.
+pub fn check_limiters(llm: &crate::llm::LlmConfig) -> Result<(), EvalError> {
+    for (key, m) in &llm.models {
+        if m.limiter.backend == crate::llm::config::LimiterBackend::Redis {
+            crate::llm::limiter::redis::check(key, m, m.rpm, m.tpm).map_err(|e| EvalError::Llm(crate::llm::LlmError::Config(e)))?;
+        }
+    }
+    Ok(())
+}
+
+/// Load and check the experiment, choose the episodes, write the manifest, read back what
+/// an earlier process recorded (`opts.resume`). `parent` is the session's ledger when the run
+/// is one of several.
+pub fn prepare(shared: &mut SharedData, opts: &EvalOptions, parent: Option<Arc<Ledger>>) -> Result<PreparedRun, EvalError> {
     let started = std::time::Instant::now();
     let config = ExperimentConfig::load(&opts.config)?;
     config.check_roles(&opts.config)?;
     let config_text = std::fs::read(&opts.config).map_err(|e| io(&opts.config, e))?;
-    let prompts = PromptSet::load(&PromptSet::default_dir())?;
+    let prompts = shared.prompts.clone();
     let kind = config.run.dataset.kind();
-    let scoring = ScoringContext::load(root, kind, &config.run.split)?;
-    let objects = match &scoring.objects {
-        Some(o) => o.clone(),
-        None => Arc::new(ObjectIndex::load(&root.reverie_bboxes())?),
-    };
+    let scoring = shared.scoring(kind, &config.run.split)?;
+    let objects = shared.objects(&scoring)?;
     // Episode selection.
     let mut episodes = config.run.subset.select(&scoring.episodes, config.run.seed);
     if let Some(ids) = &opts.episodes {
@@ -272,6 +412,18 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     if let Some(n) = opts.limit {
         episodes.truncate(n);
     }
+    if config.run.instructions == crate::pipeline::config::InstructionSource::Fine {
+        // REVERIE `instructions_l`: the first fine-grained instruction of each episode.
+        for e in &mut episodes {
+            let Some(fine) = e.fine_instructions.first() else {
+                return Err(EvalError::Selection(format!(
+                    "run.instructions = \"fine\": episode {} of {} has no instructions_l (the v1 REVERIE split files carry them; data_v2 does not)",
+                    e.instr_id, config.run.split
+                )));
+            };
+            e.instruction = fine.clone();
+        }
+    }
     let selection_sha256 = hex::encode(Sha256::digest(episodes.iter().map(|e| e.instr_id.as_str()).collect::<Vec<_>>().join("\n").as_bytes()));
     if let Some((index, count)) = opts.shard {
         if count == 0 || index >= count {
@@ -279,13 +431,8 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         }
         episodes = episodes.into_iter().enumerate().filter(|(i, _)| i % count == index).map(|(_, e)| e).collect();
     }
-    let embedder: Option<crate::actors::models::EmbedderFactory> = match (config.locator.ranker, kind) {
-        (Ranker::Minilm, crate::benchmark::DatasetKind::Reverie) => {
-            // Load once here so that a missing model is an error before any episode runs;
-            // the actor reuses it, and reloads only after a crash.
-            let first = Arc::new(TextEmbedder::load(&TextEmbedder::default_dir()).map_err(|e| EvalError::Embedding(e.to_string()))?);
-            Some(Arc::new(move || Ok(first.clone())))
-        }
+    let embedder = match (config.locator.ranker, kind) {
+        (Ranker::Minilm, crate::benchmark::DatasetKind::Reverie) => Some(shared.embedder()?),
         _ => None,
     };
     let precomputed = match (&config.perception.source, &config.perception.file) {
@@ -296,7 +443,9 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
         }
         _ => None,
     };
+    check_limiters(&config.llm)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
+    let lock = lock_dir(&opts.out, "run")?;
     let mut manifest = json!({
         "config_file": opts.config.display().to_string(),
         "config_sha256": hex::encode(Sha256::digest(&config_text)),
@@ -349,6 +498,19 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     }
     write_atomic(&opts.out.join("manifest.json"), serde_json::to_vec_pretty(&manifest).unwrap_or_default().as_slice())?;
 
+    // What the trained followers read: objects by heading and house regions, per viewpoint.
+    let trained = config.follower.models.iter().any(|m| match m {
+        crate::follower::spec::FollowerSpec::Http(_) => false,
+        crate::follower::spec::FollowerSpec::Builtin(n) => !crate::follower::spec::KEYWORD.contains(&n.as_str()),
+        crate::follower::spec::FollowerSpec::Onnx(_) => true,
+    });
+    let follower_world = if trained {
+        let regions = crate::follower::world::RegionIndex::load(&shared.root)?;
+        Some(Arc::new(crate::follower::world::FollowerWorld::build(&scoring.graphs, &objects, &regions)))
+    } else {
+        None
+    };
+
     let ledger_path = opts.out.join("ledger.jsonl");
     let earlier_calls = if opts.resume && ledger_path.exists() {
         Ledger::repair(&ledger_path)?;
@@ -356,119 +518,81 @@ pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalErro
     } else {
         Vec::new()
     };
-    let ledger = Arc::new(Ledger::open(opts.out.file_name().and_then(|n| n.to_str()).unwrap_or("run"), Some(&ledger_path))?);
+    let name = opts.out.file_name().and_then(|n| n.to_str()).unwrap_or("run").to_string();
+    let mut ledger = Ledger::open(name.clone(), Some(&ledger_path))?;
+    if let Some(p) = parent {
+        ledger = ledger.with_parent(p);
+    }
+    let ledger = Arc::new(ledger);
     ledger.absorb(&earlier_calls);
-    let cache = Arc::new(ResponseCache::new(config.llm.cache.mode, config.llm.cache.dir.clone()));
-    let mut episodes_file = std::fs::OpenOptions::new().create(true).append(true).open(&episodes_path).map_err(|e| io(&episodes_path, e))?;
-    let concurrency = opts.concurrency.unwrap_or(config.run.concurrency).max(1);
-    let total = episodes.len();
-    let bar = if opts.progress { indicatif::ProgressBar::new(total as u64) } else { indicatif::ProgressBar::hidden() };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} episodes {msg} [{elapsed_precise}]").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    let graphs: Arc<HashMap<_, _>> = Arc::new(scoring.graphs.clone());
-    let llm_cfg = config.llm.clone();
-    let in_flight = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-    // Local engines run for the whole run (and outlive gateway restarts).
-    let engines = crate::llm::engine::Engines::start(&config.llm, &opts.out)?;
-    let gw_opts = GatewayOptions { max_usd: opts.max_usd, in_flight: Some(in_flight.clone()), engines: engines.clone() };
-    // Per-episode success as records arrive, for the progress line (same metric code).
-    let by_id: HashMap<String, crate::benchmark::Episode> = scoring.episodes.iter().map(|e| (e.instr_id.clone(), e.clone())).collect();
-    let success = |rec: &EpisodeRecord| -> Option<bool> {
-        let ep = by_id.get(&rec.instr_id)?;
+    let episodes_file = std::fs::OpenOptions::new().create(true).append(true).open(&episodes_path).map_err(|e| io(&episodes_path, e))?;
+    let index = scoring.episodes.iter().enumerate().map(|(i, e)| (e.instr_id.clone(), i)).collect();
+    Ok(PreparedRun {
+        name,
+        out: opts.out.clone(),
+        max_usd: None,
+        config,
+        scoring,
+        objects,
+        precomputed,
+        embedder,
+        follower_world,
+        config_path: opts.config.clone(),
+        episodes,
+        previous,
+        ledger,
+        episodes_path,
+        episodes_file,
+        started,
+        _lock: lock,
+        index,
+    })
+}
+
+impl PreparedRun {
+    /// Whether an episode's record scores as a success (for the progress line; the same
+    /// metric code as `score`).
+    pub(crate) fn success(&self, rec: &EpisodeRecord) -> Option<bool> {
+        let scoring = &self.scoring;
+        let ep = scoring.episodes.get(*self.index.get(&rec.instr_id)?)?;
         let g = scoring.graphs.get(&ep.scan)?;
         let mut path: Vec<_> = rec.trajectory.iter().filter_map(|s| g.ix(&s.viewpoint)).collect();
         path.dedup();
         let outcome = crate::benchmark::metrics::Outcome { path: &path, pred_obj_id: rec.pred_obj_id.as_deref(), obj_heading: None, obj_elevation: None };
         crate::benchmark::metrics::evaluate(g, scoring.objects.as_deref(), ep, &outcome).ok()?.sr.map(|sr| sr > 0.5)
-    };
-    let (records, model_restarts): (Vec<EpisodeRecord>, u32) = actix::System::new().block_on(async {
-        let l = ledger.clone();
-        let factory: GatewayFactory = Arc::new(move || Gateway::build(&llm_cfg, cache.clone(), l.clone(), &gw_opts));
-        let gateway = LlmGatewayActor::start_supervised(factory);
-        let models = ModelActors::start(gateway, graphs.clone(), objects.clone(), precomputed, embedder);
-        if let Some(plan) = &opts.chaos {
-            spawn_chaos(models.clone(), *plan);
-        }
-        let ctx = Arc::new(PipelineContext::new(config.clone(), prompts.clone(), graphs, objects.clone(), models.clone()));
-        // After a fatal error (budget, quota, key, model) no new episode starts; those in
-        // flight finish and are recorded.
-        let halted = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let mut stream = futures::stream::iter(episodes.clone())
-            .map(|ep| {
-                let ctx = ctx.clone();
-                let halted = halted.clone();
-                async move {
-                    if halted.load(std::sync::atomic::Ordering::SeqCst) {
-                        return None;
-                    }
-                    let fallback = ep.instr_id.clone();
-                    let started = std::time::Instant::now();
-                    Some(EpisodeActor::run(ctx, ep).await.map(|mut rec| {
-                        rec.elapsed_s = started.elapsed().as_secs_f64();
-                        rec
-                    }).map_err(|_| fallback))
-                }
-            })
-            .buffer_unordered(concurrency);
-        let mut out = Vec::with_capacity(total);
-        let (mut successes, mut scored) = (0usize, 0usize);
-        while let Some(r) = stream.next().await {
-            let Some(r) = r else { continue };
-            let mut rec = match r {
-                Ok(rec) => rec,
-                Err(id) => {
-                    tracing::error!(episode = %id, "episode actor ended without a record");
-                    continue;
-                }
-            };
-            if rec.end_reason == "fatal" && !halted.swap(true, std::sync::atomic::Ordering::SeqCst) {
-                tracing::error!("stopping the run: {}", rec.error.as_deref().unwrap_or("fatal error"));
-            }
-            if let Some(t) = ledger.episode_totals(&rec.instr_id) {
-                rec.llm_calls = t.calls;
-                rec.tokens = t.total_tokens();
-                rec.cost_usd = t.cost_usd;
-            }
-            if let Ok(line) = serde_json::to_string(&rec) {
-                if writeln!(episodes_file, "{line}").and_then(|_| episodes_file.sync_data()).is_err() {
-                    tracing::error!(path = %episodes_path.display(), "cannot append to episodes.jsonl");
-                }
-            }
-            if let Some(ok) = success(&rec) {
-                scored += 1;
-                successes += usize::from(ok);
-            }
-            let t = ledger.summary().total;
-            let sr = if scored > 0 { 100.0 * successes as f64 / scored as f64 } else { 0.0 };
-            bar.set_message(format!(
-                "SR {sr:.1}% | {} calls, {} tokens, ${:.4}, {} in flight",
-                t.calls,
-                t.total_tokens(),
-                t.cost_usd,
-                in_flight.load(std::sync::atomic::Ordering::Relaxed)
-            ));
-            bar.inc(1);
-            out.push(rec);
-        }
-        (out, restarts(&models).await)
-    });
-    if model_restarts > 0 {
-        tracing::warn!(model_restarts, "model actors were restarted during the run");
     }
-    bar.finish_and_clear();
-    let engine_restarts = engines.restarts();
-    engines.stop();
-    let mean_episode_s = records.iter().map(|r| r.elapsed_s).sum::<f64>() / records.len().max(1) as f64;
-    ledger.flush()?;
-    // Submission in split order, metrics by the scorer.
-    let mut sorted = previous;
-    sorted.extend(records.iter().cloned());
-    let oracle = config.perception.source != crate::pipeline::config::PerceptionSource::Precomputed;
-    let metrics = write_results(&scoring, &mut sorted, oracle, &opts.out)?;
-    let mut end_reasons = std::collections::BTreeMap::new();
-    for r in &sorted {
-        *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
+
+    /// Append a finished episode's record (with its calls, tokens and cost from the ledger)
+    /// to `episodes.jsonl`, fsynced.
+    pub(crate) fn append(&mut self, rec: &mut EpisodeRecord) {
+        if let Some(t) = self.ledger.episode_totals(&rec.instr_id) {
+            rec.llm_calls = t.calls;
+            rec.tokens = t.total_tokens();
+            rec.cost_usd = t.cost_usd;
+        }
+        if let Ok(line) = serde_json::to_string(&rec) {
+            if writeln!(self.episodes_file, "{line}").and_then(|_| self.episodes_file.sync_data()).is_err() {
+                tracing::error!(path = %self.episodes_path.display(), "cannot append to episodes.jsonl");
+            }
+        }
     }
-    Ok(EvalSummary { out: opts.out.clone(), episodes: sorted.len(), metrics, ledger: ledger.summary(), end_reasons, wall_s: started.elapsed().as_secs_f64(), model_restarts, engine_restarts, mean_episode_s, concurrency })
+
+    /// Write the submission and metrics over every record (earlier and new).
+    pub fn finish(self, records: Vec<EpisodeRecord>, model_restarts: u32) -> Result<EvalSummary, EvalError> {
+        if model_restarts > 0 {
+            tracing::warn!(run = %self.name, model_restarts, "model actors were restarted during the run");
+        }
+        self.ledger.flush()?;
+        let mean_episode_s = records.iter().map(|r| r.elapsed_s).sum::<f64>() / records.len().max(1) as f64;
+        // Submission in split order, metrics by the scorer.
+        let mut sorted = self.previous;
+        sorted.extend(records);
+        let oracle = self.config.perception.source != crate::pipeline::config::PerceptionSource::Precomputed;
+        let metrics = write_results(&self.scoring, &mut sorted, oracle, &self.out)?;
+        let mut end_reasons = std::collections::BTreeMap::new();
+        for r in &sorted {
+            *end_reasons.entry(r.end_reason.clone()).or_insert(0) += 1;
+        }
+        Ok(EvalSummary { out: self.out, episodes: sorted.len(), metrics, ledger: self.ledger.summary(), end_reasons, wall_s: self.started.elapsed().as_secs_f64(), model_restarts, engine_restarts: 0, mean_episode_s, concurrency: 0 })
+    }
 }
