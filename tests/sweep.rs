@@ -229,6 +229,13 @@ fn bad_sweep_files_are_refused_with_the_file_the_run_and_the_key() {
             assert!(err.contains(w), "{body}\n-> {err}\n(missing `{w}`)");
         }
     }
+    // Paths relative to an experiment file stay relative to it in the run's effective config.
+    let p = dir.path().join("paths.toml");
+    std::fs::write(&p, "[[runs]]\nconfig = \"exp.toml\"\nset = { \"follower.models\" = [\"onnx:mine/xmodal\", \"builtin:topo\"] }\n").unwrap();
+    let planned = Sweep::load(&p).unwrap();
+    let models = serde_json::to_value(&planned.runs[0].config.follower.models).unwrap();
+    assert_eq!(models[0], format!("onnx:{}", std::path::absolute(dir.path().join("mine/xmodal")).unwrap().display()), "{models}");
+    assert_eq!(models[1], "builtin:topo");
     // The shipped ablation sweep expands to its runs, all on the ablation split, one gateway
     // holding both planner models.
     let shipped = Sweep::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/sweep_ablations.toml")).unwrap();

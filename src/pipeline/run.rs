@@ -337,11 +337,13 @@ pub struct SharedData {
     scoring: HashMap<(crate::benchmark::DatasetKind, String), Arc<ScoringContext>>,
     bboxes: Option<Arc<ObjectIndex>>,
     embedder: Option<crate::actors::models::EmbedderFactory>,
+    /// What the trained followers read, per split (a sweep's runs share one).
+    follower_worlds: HashMap<(crate::benchmark::DatasetKind, String), Arc<crate::follower::world::FollowerWorld>>,
 }
 
 impl SharedData {
     pub fn new(root: &DataRoot) -> Result<SharedData, EvalError> {
-        Ok(SharedData { root: root.clone(), prompts: PromptSet::load(&PromptSet::default_dir())?, scoring: HashMap::new(), bboxes: None, embedder: None })
+        Ok(SharedData { root: root.clone(), prompts: PromptSet::load(&PromptSet::default_dir())?, scoring: HashMap::new(), bboxes: None, embedder: None, follower_worlds: HashMap::new() })
     }
 
     pub fn scoring(&mut self, kind: crate::benchmark::DatasetKind, split: &str) -> Result<Arc<ScoringContext>, EvalError> {
@@ -361,6 +363,19 @@ impl SharedData {
             self.bboxes = Some(Arc::new(ObjectIndex::load(&self.root.reverie_bboxes())?));
         }
         Ok(self.bboxes.clone().unwrap_or_default())
+    }
+
+    /// What the trained followers read for a split (objects by heading, house regions), built
+    /// once per session.
+    fn follower_world(&mut self, scoring: &ScoringContext, objects: &ObjectIndex) -> Result<Arc<crate::follower::world::FollowerWorld>, EvalError> {
+        let key = (scoring.dataset, scoring.split.clone());
+        if let Some(w) = self.follower_worlds.get(&key) {
+            return Ok(w.clone());
+        }
+        let regions = crate::follower::world::RegionIndex::load(&self.root)?;
+        let w = Arc::new(crate::follower::world::FollowerWorld::build(&scoring.graphs, objects, &regions));
+        self.follower_worlds.insert(key, w.clone());
+        Ok(w)
     }
 
     fn embedder(&mut self) -> Result<crate::actors::models::EmbedderFactory, EvalError> {
@@ -504,12 +519,7 @@ pub fn prepare(shared: &mut SharedData, opts: &EvalOptions, parent: Option<Arc<L
         crate::follower::spec::FollowerSpec::Builtin(n) => !crate::follower::spec::KEYWORD.contains(&n.as_str()),
         crate::follower::spec::FollowerSpec::Onnx(_) => true,
     });
-    let follower_world = if trained {
-        let regions = crate::follower::world::RegionIndex::load(&shared.root)?;
-        Some(Arc::new(crate::follower::world::FollowerWorld::build(&scoring.graphs, &objects, &regions)))
-    } else {
-        None
-    };
+    let follower_world = if trained { Some(shared.follower_world(&scoring, &objects)?) } else { None };
 
     let ledger_path = opts.out.join("ledger.jsonl");
     let earlier_calls = if opts.resume && ledger_path.exists() {

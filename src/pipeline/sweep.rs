@@ -71,7 +71,7 @@ use std::sync::Arc;
 use crate::datadir::DataRoot;
 use crate::llm::cache::ResponseCache;
 use crate::llm::{ExperimentConfig, Ledger, LedgerSummary, LlmConfig};
-use crate::pipeline::run::{prepare, read_manifest, write_atomic, EvalError, EvalOptions, SharedData};
+use crate::pipeline::run::{parse_episode_records, prepare, read_manifest, write_atomic, EvalError, EvalOptions, SharedData};
 use crate::pipeline::session::{union_models, Session, SessionPlan};
 
 #[derive(Debug, thiserror::Error)]
@@ -356,10 +356,20 @@ fn effective_config(file: &Path, name: &str, whence: &str, source: &Path, overri
             });
         }
     };
-    // Relative to the experiment file, as `eval` reads it; the effective config lives elsewhere.
-    if let Some(f) = config.perception.file.as_mut() {
+    // Paths relative to the experiment file, as `eval` reads them, made absolute: the
+    // effective config lives in the run directory.
+    let source_dir = source.parent().unwrap_or(Path::new("."));
+    let anchor = |f: &mut PathBuf| {
         if f.is_relative() {
-            *f = std::path::absolute(source.parent().unwrap_or(Path::new(".")).join(&*f)).unwrap_or_else(|_| f.clone());
+            *f = std::path::absolute(source_dir.join(&*f)).unwrap_or_else(|_| f.clone());
+        }
+    };
+    if let Some(f) = config.perception.file.as_mut() {
+        anchor(f);
+    }
+    for m in &mut config.follower.models {
+        if let crate::follower::spec::FollowerSpec::Onnx(dir) = m {
+            anchor(dir);
         }
     }
     let shown = PathBuf::from(format!("{} (run `{name}`)", file.display()));
@@ -454,15 +464,11 @@ fn state_of(dir: &Path) -> Result<(RunState, usize, usize), SweepError> {
     }
     let m = read_manifest(dir)?;
     let selected: BTreeSet<String> = m["episodes"].as_array().into_iter().flatten().filter_map(|v| v.as_str().map(str::to_string)).collect();
-    // Read only (a dry run writes nothing): a torn last line is skipped here and cut by the
-    // run's resume.
-    let text = std::fs::read_to_string(dir.join("episodes.jsonl")).unwrap_or_default();
-    let done: BTreeSet<String> = text
-        .lines()
-        .filter_map(|l| serde_json::from_str::<crate::pipeline::episode::EpisodeRecord>(l).ok())
-        .filter(|r| r.end_reason != "fatal")
-        .map(|r| r.instr_id)
-        .collect();
+    // Read only (a dry run writes nothing): a torn last line is left out here and cut by
+    // the run's resume; a bad line elsewhere is an error naming it.
+    let path = dir.join("episodes.jsonl");
+    let text = std::fs::read_to_string(&path).unwrap_or_default();
+    let done: BTreeSet<String> = parse_episode_records(&path, &text)?.records.into_iter().filter(|r| r.end_reason != "fatal").map(|r| r.instr_id).collect();
     let n = selected.intersection(&done).count();
     let state = if n == selected.len() && dir.join("metrics.json").is_file() { RunState::Done } else { RunState::Partial };
     Ok((state, n, selected.len()))
