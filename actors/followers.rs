@@ -24,7 +24,7 @@ use std::time::Duration;
 use super::models::{ask_actor, Follow, FollowerActor, InjectPanic, ModelError, Restarts};
 use crate::agent::flexvln::follower::{Follower, FollowerInput, Proposal};
 use crate::env::NavGraph;
-use crate::follower::http::HttpFollowerClient;
+use crate::follower::http::{HttpFollowerClient, StepAt};
 
 /// Builds a model for one worker; called at start and after every crash.
 pub type OnnxFactory = Arc<dyn Fn() -> Result<Box<dyn Follower>, String> + Send + Sync>;
@@ -129,7 +129,8 @@ impl Handler<Follow> for HttpFollowerActor {
             let client = client.ok_or_else(|| ModelError::Failed(format!("follower {url}: no HTTP client")))?;
             let g = graph.ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
             let start = m.visited.first().copied().unwrap_or(m.current);
-            client.step(&m.episode, &m.scan, &g, start, m.current, m.heading, &m.guidance, m.moves).await.map_err(ModelError::Failed)
+            let at = StepAt { scan: &m.scan, graph: &g, start, current: m.current, heading: m.heading, instruction: &m.guidance, moves: m.moves };
+            client.step(&m.episode, &at).await.map_err(ModelError::Failed)
         })
     }
 }

@@ -246,13 +246,13 @@ fn a_model_behind_the_http_protocol_walks_exactly_as_it_does_in_process() {
     let server = serve(&data, "builtin:xmodal");
     let tmp = tempfile::tempdir().unwrap();
     let root = DataRoot::at(&data);
-    // One episode at a time: the single-threaded reference server was seen to stall with
-    // several sessions opening at once (an open bug of the reference server, not the client).
+    // Eight episodes at a time, so sessions open, step and close concurrently (the first
+    // reference server, on tiny_http, stalled when more than four clients connected at once).
     let run = |name: &str, models: &[&str], limit: usize| {
         let dir = tmp.path().join(name);
         std::fs::create_dir_all(&dir).unwrap();
         let config = follower_config(&dir, models, "");
-        eval(&root, &EvalOptions { config, out: dir.join("run"), limit: Some(limit), concurrency: Some(1), ..Default::default() }).unwrap();
+        eval(&root, &EvalOptions { config, out: dir.join("run"), limit: Some(limit), concurrency: Some(8), ..Default::default() }).unwrap();
         records(&dir.join("run"))
     };
     let remote = run("remote", &[&server.url], 16);

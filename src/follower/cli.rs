@@ -162,12 +162,12 @@ pub fn run(cmd: FollowerCommand, root: &DataRoot) -> Result<(), FollowerCliError
             let objects = ObjectIndex::load(&root.reverie_bboxes())?;
             let regions = RegionIndex::load(root)?;
             let world = Arc::new(FollowerWorld::build(&graphs, &objects, &regions));
-            let server = tiny_http::Server::http(("127.0.0.1", a.port)).map_err(|e| FollowerCliError::Other(format!("binding 127.0.0.1:{}: {e}", a.port)))?;
-            let addr = server.server_addr().to_ip().map(|a| a.to_string()).unwrap_or_default();
+            let listener = std::net::TcpListener::bind(("127.0.0.1", a.port)).map_err(|e| FollowerCliError::Other(format!("binding 127.0.0.1:{}: {e}", a.port)))?;
+            let addr = listener.local_addr().map(|a| a.to_string()).unwrap_or_default();
             println!("listening on http://{addr}");
             use std::io::Write;
             let _ = std::io::stdout().flush();
-            super::http::serve(server, model, world, Arc::new(graphs));
+            super::http::serve(listener, model, world, Arc::new(graphs)).map_err(|e| FollowerCliError::Other(format!("follower server on {addr}: {e}")))?;
             Ok(())
         }
         FollowerCommand::Validate(a) => {

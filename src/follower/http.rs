@@ -105,6 +105,21 @@ fn error_chain(e: &dyn std::error::Error) -> String {
     s
 }
 
+/// Where one step of an episode stands, as the client sends it.
+#[derive(Clone, Copy)]
+pub struct StepAt<'a> {
+    pub scan: &'a str,
+    pub graph: &'a NavGraph,
+    /// The episode's first viewpoint (sent when the session opens).
+    pub start: NodeIx,
+    pub current: NodeIx,
+    pub heading: f64,
+    /// Every guidance so far, joined (re-sent when it changes).
+    pub instruction: &'a str,
+    /// Moves already made for the current guidance.
+    pub moves: usize,
+}
+
 /// The client side: one remote session per episode.
 pub struct HttpFollowerClient {
     base: String,
@@ -130,9 +145,8 @@ impl HttpFollowerClient {
             let mut req = self.client.request(method.clone(), &url);
             req = match body {
                 Some(b) => req.json(b),
-                // DELETE carries `{}` with its length: without a Content-Length, some servers
-                // (tiny_http among them) read the body to the end of a kept-alive connection
-                // and so swallow the next request sent on it.
+                // DELETE carries `{}` with its length too, so a server that reads a body
+                // from every request finds one and never waits for more.
                 None => req.json(&serde_json::json!({})),
             };
             match req.send().await {
@@ -157,7 +171,8 @@ impl HttpFollowerClient {
     }
 
     /// One step of `episode`: opens the session and (re)sends the instruction as needed.
-    pub async fn step(&self, episode: &str, scan: &str, g: &NavGraph, start: NodeIx, current: NodeIx, heading: f64, instruction: &str, moves: usize) -> Result<Proposal, String> {
+    pub async fn step(&self, episode: &str, at: &StepAt<'_>) -> Result<Proposal, String> {
+        let StepAt { scan, graph: g, start, current, heading, instruction, moves } = *at;
         let known = self.sessions.lock().unwrap_or_else(|p| p.into_inner()).get(episode).cloned();
         let (session, sent) = match known {
             Some(s) => s,
@@ -201,33 +216,78 @@ struct ServerSession {
     instruction: String,
 }
 
+/// What the reference server keeps: the model and the open sessions.
+struct ServerState {
+    follower: OnnxFollower,
+    sessions: HashMap<String, ServerSession>,
+    next_id: u64,
+}
+
 /// Serve `model` behind the protocol on `listener` until the process ends. Sessions are
 /// kept in memory; a step's viewpoint is appended to the session's trajectory when it moved.
-pub fn serve(server: tiny_http::Server, model: FollowerModel, world: Arc<FollowerWorld>, graphs: Arc<HashMap<String, Arc<NavGraph>>>) {
+///
+/// Each connection gets its own task (hyper's HTTP/1.1 server on a tokio runtime), so any
+/// number of clients may keep connections alive at once. (The first version used tiny_http,
+/// whose connection pool starts four threads and queues connections that arrive while they
+/// are busy; a kept-alive connection holds its thread, so a burst of more clients than that
+/// left the rest waiting until their requests timed out.) Requests are handled one at a
+/// time behind a mutex: a step is a fraction of a millisecond of model time.
+pub fn serve(listener: std::net::TcpListener, model: FollowerModel, world: Arc<FollowerWorld>, graphs: Arc<HashMap<String, Arc<NavGraph>>>) -> std::io::Result<()> {
     let name = model.meta.name.clone();
-    let mut follower = OnnxFollower::new(name, model, world);
-    let mut sessions: HashMap<String, ServerSession> = HashMap::new();
-    let mut next_id = 0u64;
-    for mut req in server.incoming_requests() {
-        let mut body = String::new();
-        // Only POST and PUT carry a body; reading one elsewhere could wait for the client.
-        let has_body = matches!(req.method(), tiny_http::Method::Post | tiny_http::Method::Put);
-        let read = if has_body { std::io::Read::read_to_string(req.as_reader(), &mut body).map(|_| ()) } else { Ok(()) };
-        let reply = match read {
-            Err(e) => Err((400, format!("reading the body: {e}"))),
-            Ok(_) => route(req.method(), req.url(), &body, &mut sessions, &mut next_id, &mut follower, &graphs),
-        };
-        let (code, text) = match reply {
-            Ok(v) => (200, v.to_string()),
-            Err((code, message)) => (code, serde_json::json!({ "error": message }).to_string()),
-        };
-        let header = tiny_http::Header::from_bytes("Content-Type", "application/json").expect("static header");
-        let _ = req.respond(tiny_http::Response::from_string(text).with_status_code(code).with_header(header));
-    }
+    let state = Arc::new(Mutex::new(ServerState { follower: OnnxFollower::new(name, model, world), sessions: HashMap::new(), next_id: 0 }));
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async move {
+        listener.set_nonblocking(true)?;
+        let listener = tokio::net::TcpListener::from_std(listener)?;
+        loop {
+            let (stream, _) = match listener.accept().await {
+                Ok(c) => c,
+                // Out of file descriptors and the like: wait, then accept again.
+                Err(e) => {
+                    tracing::warn!("follower server: accept failed: {e}");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            };
+            let _ = stream.set_nodelay(true);
+            let (state, graphs) = (state.clone(), graphs.clone());
+            tokio::spawn(async move {
+                let service = hyper::service::service_fn(move |req| handle(req, state.clone(), graphs.clone()));
+                // A client that goes away mid-request ends only its own connection.
+                let _ = hyper::server::conn::http1::Builder::new().serve_connection(hyper_util::rt::TokioIo::new(stream), service).await;
+            });
+        }
+    })
+}
+
+async fn handle(
+    req: hyper::Request<hyper::body::Incoming>,
+    state: Arc<Mutex<ServerState>>,
+    graphs: Arc<HashMap<String, Arc<NavGraph>>>,
+) -> Result<hyper::Response<http_body_util::Full<bytes::Bytes>>, std::convert::Infallible> {
+    use http_body_util::BodyExt;
+    let (parts, body) = req.into_parts();
+    let reply = match body.collect().await {
+        Err(e) => Err((400, format!("reading the body: {e}"))),
+        Ok(b) => {
+            let body = String::from_utf8_lossy(&b.to_bytes()).into_owned();
+            let mut st = state.lock().unwrap_or_else(|p| p.into_inner());
+            let st = &mut *st;
+            route(&parts.method, parts.uri.path(), &body, &mut st.sessions, &mut st.next_id, &mut st.follower, &graphs)
+        }
+    };
+    let (code, text) = match reply {
+        Ok(v) => (200, v.to_string()),
+        Err((code, message)) => (code, serde_json::json!({ "error": message }).to_string()),
+    };
+    let mut resp = hyper::Response::new(http_body_util::Full::new(bytes::Bytes::from(text)));
+    *resp.status_mut() = hyper::StatusCode::from_u16(code).unwrap_or(hyper::StatusCode::INTERNAL_SERVER_ERROR);
+    resp.headers_mut().insert(hyper::header::CONTENT_TYPE, hyper::header::HeaderValue::from_static("application/json"));
+    Ok(resp)
 }
 
 fn route(
-    method: &tiny_http::Method,
+    method: &hyper::Method,
     url: &str,
     body: &str,
     sessions: &mut HashMap<String, ServerSession>,
@@ -235,11 +295,11 @@ fn route(
     follower: &mut OnnxFollower,
     graphs: &HashMap<String, Arc<NavGraph>>,
 ) -> Result<serde_json::Value, (u16, String)> {
-    use tiny_http::Method;
+    use hyper::Method;
     let parts: Vec<&str> = url.trim_matches('/').split('/').collect();
     let parse = |what: &str| -> Result<serde_json::Value, (u16, String)> { serde_json::from_str(body).map_err(|e| (400, format!("{what}: {e}"))) };
     match (method, parts.as_slice()) {
-        (Method::Post, ["sessions"]) => {
+        (&Method::POST, ["sessions"]) => {
             let s: StartSession = serde_json::from_value(parse("session start")?).map_err(|e| (400, format!("session start: {e}")))?;
             let g = graphs.get(&s.scan).ok_or((404, format!("unknown scan {}", s.scan)))?;
             let start = g.ix(&s.viewpoint).ok_or((404, format!("viewpoint {} is not in scan {}", s.viewpoint, s.scan)))?;
@@ -248,13 +308,13 @@ fn route(
             sessions.insert(id.clone(), ServerSession { scan: s.scan, trajectory: vec![start], instruction: String::new() });
             Ok(serde_json::json!({ "session": id }))
         }
-        (Method::Put, ["sessions", id, "instruction"]) => {
+        (&Method::PUT, ["sessions", id, "instruction"]) => {
             let s: SetInstruction = serde_json::from_value(parse("instruction")?).map_err(|e| (400, format!("instruction: {e}")))?;
             let sess = sessions.get_mut(*id).ok_or((404, format!("no session {id}")))?;
             sess.instruction = s.instruction;
             Ok(serde_json::json!({}))
         }
-        (Method::Post, ["sessions", id, "step"]) => {
+        (&Method::POST, ["sessions", id, "step"]) => {
             let s: StepRequest = serde_json::from_value(parse("step")?).map_err(|e| (400, format!("step: {e}")))?;
             let sess = sessions.get_mut(*id).ok_or((404, format!("no session {id}")))?;
             let g = &graphs[&sess.scan];
@@ -273,8 +333,8 @@ fn route(
                 .collect();
             Ok(serde_json::json!({ "logits": logits, "stop": p.stop }))
         }
-        (Method::Get, ["sessions"]) => Ok(serde_json::json!({ "open": sessions.len() })),
-        (Method::Delete, ["sessions", id]) => {
+        (&Method::GET, ["sessions"]) => Ok(serde_json::json!({ "open": sessions.len() })),
+        (&Method::DELETE, ["sessions", id]) => {
             sessions.remove(*id).ok_or((404, format!("no session {id}")))?;
             Ok(serde_json::json!({}))
         }
