@@ -33,10 +33,6 @@ out="${FLEXVLN_OUT:-runs/quickstart-$(date +%Y%m%d-%H%M%S)}"
 echo "== FlexVLN on REVERIE val_unseen (ablation split, first $episodes episodes) with $config"
 "$bin" eval --config "$config" --limit "$episodes" --out "$out"
 
-# The HTML report, where this build has `flexvln report`.
-if "$bin" report --help >/dev/null 2>&1; then
-    "$bin" report "$out" --out "$out/report.html"
-    echo "report: $out/report.html"
-else
-    echo "run directory: $out (episodes.jsonl, ledger.jsonl, metrics.json, submission.json)"
-fi
+# The HTML report (and report.md) of the run: metric tables, cost, latency, trajectory plots.
+"$bin" report "$out" --out "$out/report.html"
+echo "report: $out/report.html"
