@@ -29,6 +29,7 @@ use super::model::{FollowerModel, OnnxFollower};
 use super::world::FollowerWorld;
 use crate::agent::flexvln::follower::{Follower, FollowerInput, Proposal};
 use crate::env::{NavGraph, NodeIx};
+use crate::llm::gateway::error_chain;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct StartSession {
@@ -91,18 +92,6 @@ pub fn check_reply(url: &str, req: &StepRequest, reply: &StepReply) -> Result<()
         return Err(format!("follower {url}: step reply: `stop` is not a finite number"));
     }
     Ok(())
-}
-
-/// An error with its causes (reqwest's own message omits them).
-fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut s = e.to_string();
-    let mut cur = e.source();
-    while let Some(c) = cur {
-        s.push_str(": ");
-        s.push_str(&c.to_string());
-        cur = c.source();
-    }
-    s
 }
 
 /// Where one step of an episode stands, as the client sends it.

@@ -624,7 +624,9 @@ pub fn backoff(retry: &RetryConfig, attempt: u32) -> Duration {
     Duration::from_secs_f64(rand::thread_rng().gen_range(0.0..=cap.max(0.0)) / 1000.0)
 }
 
-fn error_chain(e: &dyn std::error::Error) -> String {
+/// An error with its causes, joined by `: ` (reqwest's own message omits them: "error
+/// sending request" says nothing of the refused connection under it).
+pub(crate) fn error_chain(e: &dyn std::error::Error) -> String {
     let mut s = e.to_string();
     let mut cur = e.source();
     while let Some(c) = cur {
