@@ -65,6 +65,14 @@ fn llm_config(m: ModelConfig) -> LlmConfig {
     cfg
 }
 
+/// A gateway whose one model runs on `engine`, with no response cache (must be built inside
+/// a tokio runtime). `ledger` defaults to an in-memory one.
+fn engine_gateway(cfg: &LlmConfig, dir: &Path, engine: &Arc<LocalEngine>, ledger: Option<Arc<Ledger>>, in_flight: Option<Arc<AtomicUsize>>) -> Gateway {
+    let ledger = ledger.unwrap_or_else(|| Arc::new(Ledger::open("t", None).unwrap()));
+    let options = GatewayOptions { in_flight, engines: Engines::from_engines([engine.clone()]), ..Default::default() };
+    Gateway::build(cfg, Arc::new(ResponseCache::new(CacheMode::Off, dir.join("cache"))), ledger, &options).unwrap()
+}
+
 fn alive(pid: u32) -> bool {
     // A reaped process has no /proc entry; a zombie would still show `Z`.
     std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| !s.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'))
@@ -117,13 +125,7 @@ fn a_killed_engine_is_restarted_and_the_calls_in_flight_are_retried_to_success()
     let ledger = Arc::new(Ledger::open("engine-test", Some(&ledger_path)).unwrap());
     let cfg = llm_config(m);
     let gw = rt.block_on(async {
-        Gateway::build(
-            &cfg,
-            Arc::new(ResponseCache::new(CacheMode::Off, dir.path().join("cache"))),
-            ledger.clone(),
-            &GatewayOptions { in_flight: Some(in_flight.clone()), engines: Engines::from_engines([engine.clone()]), ..Default::default() },
-        )
-        .unwrap()
+        engine_gateway(&cfg, dir.path(), &engine, Some(ledger.clone()), Some(in_flight.clone()))
     });
     // Four calls with prompts long enough (about 200 tokens each, a few seconds on 2 cores)
     // that they are still being processed when the engine dies.
@@ -195,13 +197,7 @@ fn llama_server_constrains_replies_to_each_roles_schema() {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let cfg = llm_config(m);
     rt.block_on(async {
-        let gw = Gateway::build(
-            &cfg,
-            Arc::new(ResponseCache::new(CacheMode::Off, dir.path().join("cache"))),
-            Arc::new(Ledger::open("t", None).unwrap()),
-            &GatewayOptions { engines: Engines::from_engines([engine.clone()]), ..Default::default() },
-        )
-        .unwrap();
+        let gw = engine_gateway(&cfg, dir.path(), &engine, None, None);
         let user = "Instruction: Go to the kitchen and pick up the red cup on the counter.\n\nNavigation History:\n(none)\n\nCurrent Observation:\n\
             Height off ground is 1.2 meters. Front: Objects in 3m: table, chair. Right: Objects in 3m: door. Back: Objects in 3m: sofa. Left: Objects in 3m: counter, sink.";
         // The four roles at once (the engine's slots decode them together).
@@ -267,13 +263,7 @@ fn engine_start_failures_and_repeated_crashes_are_clear_errors() {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let cfg = llm_config(fragile);
     let err = rt.block_on(async {
-        let gw = Gateway::build(
-            &cfg,
-            Arc::new(ResponseCache::new(CacheMode::Off, dir.path().join("cache"))),
-            Arc::new(Ledger::open("t", None).unwrap()),
-            &GatewayOptions { engines: Engines::from_engines([engine.clone()]), ..Default::default() },
-        )
-        .unwrap();
+        let gw = engine_gateway(&cfg, dir.path(), &engine, None, None);
         gw.chat(ChatRequest::new("smol", "test", vec![Message::user("hi")])).await.unwrap_err()
     });
     assert!(err.is_fatal() && err.to_string().contains("given up"), "{err}");
