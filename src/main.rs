@@ -343,6 +343,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Sweep(args) => run_sweep(&root, args),
         Command::Merge { runs, out, json } => {
             let m = flexvln::pipeline::merge::merge(&root, &runs, &out)?;
+            if !m.missing.is_empty() {
+                let shown: Vec<&str> = m.missing.iter().take(5).map(String::as_str).collect();
+                let more = if m.missing.len() > shown.len() { ", …" } else { "" };
+                eprintln!(
+                    "warning: {} of the {} selected episodes are in no run ({}{more}; all listed in {}): the metrics cover the {} that are",
+                    m.missing.len(),
+                    m.selected,
+                    shown.join(", "),
+                    out.join("manifest.json").display(),
+                    m.episodes
+                );
+            }
             if json {
                 println!("{}", m.metrics);
             } else {

@@ -521,6 +521,31 @@ fn shards_merge_into_the_unsharded_run_and_bad_merges_are_refused() {
     eval(&root, &EvalOptions { config: other, out: dir.path().join("foreign"), limit: Some(9), shard: Some((1, 3)), ..Default::default() }).unwrap();
     let err = flexvln::pipeline::merge::merge(&root, &[shard_dirs[0].clone(), dir.path().join("foreign")], &dir.path().join("mixed")).unwrap_err().to_string();
     assert!(err.contains("not a shard of the same run") && err.contains("config_sha256"), "{err}");
+    // A run stopped after 5 of its 9 episodes, finished by a second process over the other
+    // 4 (`--episodes`): a part of the same run, merged like a shard.
+    let head = dir.path().join("head");
+    std::fs::create_dir_all(&head).unwrap();
+    std::fs::copy(dir.path().join("whole/manifest.json"), head.join("manifest.json")).unwrap();
+    let lines: Vec<String> = std::fs::read_to_string(dir.path().join("whole/episodes.jsonl")).unwrap().lines().map(str::to_string).collect();
+    std::fs::write(head.join("episodes.jsonl"), lines[..5].join("\n") + "\n").unwrap();
+    let done: Vec<String> = records(&head).into_iter().map(|r| r.instr_id).collect();
+    let whole_manifest: Value = serde_json::from_slice(&std::fs::read(head.join("manifest.json")).unwrap()).unwrap();
+    let rest: Vec<String> = whole_manifest["episodes"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).filter(|id| !done.contains(id)).collect();
+    let part = eval(&root, &EvalOptions { config: config.clone(), out: dir.path().join("rest"), episodes: Some(rest.clone()), ..Default::default() }).unwrap();
+    assert_eq!(part.episodes, 4);
+    let joined = flexvln::pipeline::merge::merge(&root, &[head.clone(), dir.path().join("rest")], &dir.path().join("joined")).unwrap();
+    assert_eq!((joined.episodes, joined.selected), (9, 9));
+    assert!(joined.missing.is_empty());
+    assert_eq!(joined.metrics, whole.metrics, "the head and its rest score as the whole run");
+    // The head alone: merged, and the 4 missing episodes are named, in selection order.
+    let alone = flexvln::pipeline::merge::merge(&root, std::slice::from_ref(&head), &dir.path().join("alone")).unwrap();
+    assert_eq!((alone.episodes, alone.selected, &alone.missing), (5, 9, &rest));
+    let m: Value = serde_json::from_slice(&std::fs::read(dir.path().join("alone/manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["missing_episodes"], serde_json::json!(rest));
+    // A run that selected an episode the first did not is no part of it.
+    eval(&root, &EvalOptions { config: config.clone(), out: dir.path().join("wider"), limit: Some(10), ..Default::default() }).unwrap();
+    let err = flexvln::pipeline::merge::merge(&root, &[head, dir.path().join("wider")], &dir.path().join("bad")).unwrap_err().to_string();
+    assert!(err.contains("selection_sha256 differs") && err.contains("is not among the 9 episodes"), "{err}");
     // The binary takes its shard from Slurm's array variables.
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_flexvln"))
         .args(["--data-dir", data.to_str().unwrap(), "eval", "--config", config.to_str().unwrap(), "--out", dir.path().join("slurm").to_str().unwrap(), "--limit", "9"])

@@ -2,8 +2,11 @@
 //!
 //! The shards must come from the same experiment (config hash, prompt hashes, models,
 //! dataset, split, episode selection, shard count); an episode may appear in one shard only.
-//! Metrics and cost are recomputed from the per-episode records and ledger rows (never
-//! averaged from the shards' own summaries).
+//! A run of the same experiment whose selection differs is taken as a *part* when every
+//! episode it selected is one the first run selected: that is how a slow run is finished by a
+//! second process (`eval --episodes <the rest>` beside `eval --resume`). Metrics and cost are
+//! recomputed from the per-episode records and ledger rows (never averaged from the shards'
+//! own summaries); selected episodes that no run finished are counted and listed, not hidden.
 
 use serde_json::json;
 use std::collections::HashSet;
@@ -21,9 +24,18 @@ pub struct MergeSummary {
     pub episodes: usize,
     pub metrics: serde_json::Value,
     pub ledger: LedgerSummary,
+    /// Episodes the runs selected (the union of their manifests' `episodes`).
+    pub selected: usize,
+    /// Selected episodes that no run finished, in selection order.
+    pub missing: Vec<String>,
 }
 
-const SAME: [&str; 6] = ["config_sha256", "prompts", "models", "dataset", "split", "selection_sha256"];
+/// What makes two runs the same experiment.
+const SAME: [&str; 5] = ["config_sha256", "prompts", "models", "dataset", "split"];
+
+fn episode_ids(m: &serde_json::Value) -> Vec<String> {
+    m["episodes"].as_array().map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_string)).collect()).unwrap_or_default()
+}
 
 pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSummary, EvalError> {
     let Some(first) = runs.first() else { return Err(EvalError::Selection("merge needs at least one run directory".into())) };
@@ -32,14 +44,34 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
     let mut calls = Vec::new();
     let mut seen: HashSet<String> = HashSet::new();
     let mut shards = Vec::new();
+    let base_ids: HashSet<String> = episode_ids(&base).into_iter().collect();
+    let mut selection: Vec<String> = Vec::new();
+    let mut selected: HashSet<String> = HashSet::new();
     for dir in runs {
         let m = read_manifest(dir)?;
         let differ: Vec<&str> = SAME.into_iter().filter(|k| m[*k] != base[*k]).collect();
         if !differ.is_empty() {
             return Err(EvalError::Selection(format!("{}: not a shard of the same run as {}: {} differ", dir.display(), first.display(), differ.join(", "))));
         }
-        if m["shard"]["count"] != base["shard"]["count"] {
+        let ids = episode_ids(&m);
+        if m["selection_sha256"] != base["selection_sha256"] {
+            // Not a shard: a part, if it selected only episodes the first run selected.
+            if let Some(other) = ids.iter().find(|id| !base_ids.contains(*id)) {
+                return Err(EvalError::Selection(format!(
+                    "{}: not a shard of the same run as {}: selection_sha256 differs, and its episode {other} is not among the {} episodes {} selected",
+                    dir.display(),
+                    first.display(),
+                    base_ids.len(),
+                    first.display()
+                )));
+            }
+        } else if m["shard"]["count"] != base["shard"]["count"] {
             return Err(EvalError::Selection(format!("{}: shard count {} differs from {}'s {}", dir.display(), m["shard"]["count"], first.display(), base["shard"]["count"])));
+        }
+        for id in ids {
+            if selected.insert(id.clone()) {
+                selection.push(id);
+            }
         }
         shards.push(m["shard"].clone());
         for r in read_episode_records(&dir.join("episodes.jsonl"))? {
@@ -66,6 +98,8 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
     manifest["merged_from"] = json!(runs.iter().map(|r| r.display().to_string()).collect::<Vec<_>>());
     manifest["merged_shards"] = json!(shards);
     manifest["episodes"] = json!(records.iter().map(|r| r.instr_id.clone()).collect::<Vec<_>>());
+    let missing: Vec<String> = selection.iter().filter(|id| !seen.contains(*id)).cloned().collect();
+    manifest["missing_episodes"] = json!(missing);
     write_atomic(&out.join("manifest.json"), serde_json::to_vec_pretty(&manifest).unwrap_or_default().as_slice())?;
-    Ok(MergeSummary { episodes: records.len(), metrics, ledger: LedgerSummary::from_records(&calls) })
+    Ok(MergeSummary { episodes: records.len(), metrics, ledger: LedgerSummary::from_records(&calls), selected: selection.len(), missing })
 }
