@@ -16,7 +16,7 @@ use crate::benchmark::score::ScoringContext;
 use crate::datadir::DataRoot;
 use crate::llm::{Ledger, LedgerSummary};
 use crate::pipeline::episode::EpisodeRecord;
-use crate::pipeline::run::{read_episode_records, read_manifest, write_atomic, write_results, EvalError};
+use crate::pipeline::run::{manifest_episodes, read_episode_records, read_manifest, write_atomic, write_results, EvalError};
 
 /// What a merge produced.
 #[derive(Debug, Clone)]
@@ -33,10 +33,6 @@ pub struct MergeSummary {
 /// What makes two runs the same experiment.
 const SAME: [&str; 5] = ["config_sha256", "prompts", "models", "dataset", "split"];
 
-fn episode_ids(m: &serde_json::Value) -> Vec<String> {
-    m["episodes"].as_array().map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_string)).collect()).unwrap_or_default()
-}
-
 pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSummary, EvalError> {
     let Some(first) = runs.first() else { return Err(EvalError::Selection("merge needs at least one run directory".into())) };
     let base = read_manifest(first)?;
@@ -44,7 +40,7 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
     let mut calls = Vec::new();
     let mut seen: HashSet<String> = HashSet::new();
     let mut shards = Vec::new();
-    let base_ids: HashSet<String> = episode_ids(&base).into_iter().collect();
+    let base_ids: HashSet<String> = manifest_episodes(&base).unwrap_or_default().into_iter().collect();
     let mut selection: Vec<String> = Vec::new();
     let mut selected: HashSet<String> = HashSet::new();
     for dir in runs {
@@ -53,7 +49,7 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
         if !differ.is_empty() {
             return Err(EvalError::Selection(format!("{}: not a shard of the same run as {}: {} differ", dir.display(), first.display(), differ.join(", "))));
         }
-        let ids = episode_ids(&m);
+        let ids = manifest_episodes(&m).unwrap_or_default();
         if m["selection_sha256"] != base["selection_sha256"] {
             // Not a shard: a part, if it selected only episodes the first run selected.
             if let Some(other) = ids.iter().find(|id| !base_ids.contains(*id)) {

@@ -117,7 +117,7 @@ impl EvalOptions {
         let m = read_manifest(dir)?;
         let config = m["config_file"].as_str().map(PathBuf::from).ok_or_else(|| EvalError::Selection(format!("{}: manifest.json has no config_file", dir.display())))?;
         // The run's own episode selection (it may have been --limit or --episodes).
-        let episodes = m["episodes"].as_array().map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_string)).collect());
+        let episodes = manifest_episodes(&m);
         Ok(EvalOptions { config, out: dir.to_path_buf(), resume: true, episodes, ..Default::default() })
     }
 }
@@ -126,6 +126,11 @@ pub(crate) fn read_manifest(dir: &Path) -> Result<serde_json::Value, EvalError> 
     let p = dir.join("manifest.json");
     let bytes = std::fs::read(&p).map_err(|e| io(&p, format!("{e} (is this a run directory?)")))?;
     serde_json::from_slice(&bytes).map_err(|e| io(&p, e))
+}
+
+/// The episode ids a manifest selected (`manifest.episodes`), in selection order.
+pub(crate) fn manifest_episodes(m: &serde_json::Value) -> Option<Vec<String>> {
+    m["episodes"].as_array().map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_string)).collect())
 }
 
 /// Read `episodes.jsonl`; a torn last line (a crash mid-write) is dropped with a warning and
