@@ -2,7 +2,7 @@
 //! agent's state machine runs as a future in the actor's context), hands the record to
 //! whoever started it, and stops. An agent never fails on model or data errors (they end
 //! the episode with a reason); a panic would be a bug, and is caught and turned into an
-//! `error` record, so no episode is ever lost.
+//! `infrastructure` end (not an outcome: the episode runs again), so no episode is ever lost.
 
 use actix::prelude::*;
 use futures::FutureExt;
@@ -41,8 +41,9 @@ impl Actor for EpisodeActor {
             return ctx.stop();
         };
         let mut fallback = EpisodeRecord::new(&ep);
-        fallback.end_reason = EndReason::Error;
-        fallback.error = Some("the episode's state machine panicked (a bug); recorded as an error".into());
+        // A bug is not the agent's outcome: the episode is not scored and runs again.
+        fallback.end_reason = EndReason::Infrastructure;
+        fallback.error = Some("the episode's state machine panicked (a bug); not recorded, resume runs it again".into());
         let fut = AssertUnwindSafe(self.agent.episode(ep)).catch_unwind();
         ctx.spawn(fut.into_actor(self).map(move |result, act, ctx| {
             let record = result.unwrap_or(fallback);

@@ -4,7 +4,8 @@
 //! actix 0.13's `Supervisor` restarts an actor only after it *stops itself*, never after a
 //! panic, and it reuses the actor value. So every handler runs inside `catch_unwind`
 //! ([`guarded`]); a panic becomes `ctx.stop()` and the supervisor restarts the actor, whose
-//! `restarting()` rebuilds its model from its factory. The caller of a crashed request gets
+//! `restarting()` rebuilds its model from its factory; the futures of async handlers run
+//! inside `catch_unwind` too ([`guarded_async`]). The caller of a crashed request gets
 //! [`ModelError::Crashed`] and [`ask_actor`] asks again once the actor is back.
 
 use actix::prelude::*;
@@ -38,6 +39,33 @@ where
             Err(ModelError::Crashed(what))
         }
     }
+}
+
+/// The guard of async handlers: run `fut` on the actor's context; a panic in it (anywhere
+/// before it completes) stops the actor, so its `Supervisor` restarts it, and answers
+/// [`ModelError::Crashed`], as [`guarded`] does for the sync handlers. The caller's
+/// [`ask_actor`] asks again once the actor is back.
+pub fn guarded_async<A, T>(
+    what: &'static str,
+    fut: impl std::future::Future<Output = Result<T, ModelError>> + 'static,
+) -> ResponseActFuture<A, Result<T, ModelError>>
+where
+    A: Actor<Context = Context<A>>,
+    T: 'static,
+{
+    use futures::FutureExt;
+    Box::pin(
+        actix::fut::wrap_future::<_, A>(AssertUnwindSafe(fut).catch_unwind()).map(
+            move |r, _act: &mut A, ctx: &mut Context<A>| match r {
+                Ok(v) => v,
+                Err(_) => {
+                    tracing::error!("{what} actor panicked in an async handler; restarting it");
+                    ctx.stop();
+                    Err(ModelError::Crashed(what))
+                }
+            },
+        ),
+    )
 }
 
 /// Crash-test hook: makes an actor's handler panic, as a bug would.

@@ -35,6 +35,7 @@ pub mod benchmark;
 pub mod data;
 pub mod datadir;
 pub mod env;
+pub mod files;
 pub mod llm;
 pub mod models;
 pub mod prompts;

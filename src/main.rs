@@ -9,6 +9,9 @@ use std::process::ExitCode;
 
 mod cli;
 
+use cli::{out, outln};
+use flexvln::run::exit;
+
 use flexvln::agents::baseline::{self, BaselineAgent};
 use flexvln::benchmark::score::{score_file, ScoreOptions, ScoreReport, ScoringContext};
 use flexvln::benchmark::{datasets, metrics, submission, DatasetKind};
@@ -59,6 +62,10 @@ enum Command {
         /// Print the metrics as one JSON object
         #[arg(long)]
         json: bool,
+        /// Replace an earlier merge in --out (never a run of `eval`, a locked directory or one
+        /// holding an input)
+        #[arg(long)]
+        force: bool,
     },
     /// Trained followers: training rows (`dataset`), a model alone (`validate`), the HTTP protocol (`serve`)
     Follower {
@@ -89,6 +96,9 @@ struct ReportArgs {
     /// Plot exactly these episodes (comma-separated ids) instead
     #[arg(long, value_delimiter = ',', value_name = "ID,...")]
     plot_episodes: Option<Vec<String>>,
+    /// Replace an existing page (and its .md); never a file inside a run or an input
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Args)]
@@ -284,9 +294,12 @@ struct ScoreArgs {
     /// Score the entries present and report coverage instead of failing on missing ids
     #[arg(long)]
     allow_missing: bool,
-    /// Also write per-episode metric rows (JSON lines) to this file
+    /// Also write per-episode metric rows (JSON lines) to this file (a new file)
     #[arg(long, value_name = "FILE")]
     per_episode: Option<PathBuf>,
+    /// Replace an existing --per-episode file (never a file inside a run or the submission)
+    #[arg(long)]
+    force: bool,
     /// The submission file
     file: PathBuf,
 }
@@ -304,6 +317,9 @@ struct BaselineArgs {
     /// Seed of the random walk
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Replace an existing --out file (never a file inside a run)
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Args)]
@@ -313,6 +329,9 @@ struct EpisodesArgs {
     /// Output file (default: stdout)
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
+    /// Replace an existing --out file (never a file inside a run)
+    #[arg(long)]
+    force: bool,
 }
 
 fn main() -> ExitCode {
@@ -323,12 +342,14 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    let cli = Cli::parse();
-    match run(cli) {
+    let args = Cli::parse();
+    match run(args) {
         Ok(code) => code,
+        // A closed stdout (`flexvln … | head`): end quietly, as a process killed by SIGPIPE.
+        Err(e) if cli::is_broken_pipe(&e) => ExitCode::from(exit::BROKEN_PIPE),
         Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
+            let _ = writeln!(std::io::stderr(), "error: {e:#}");
+            ExitCode::from(exit::ERROR)
         }
     }
 }
@@ -345,10 +366,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Score(args) => score(&root, args),
         Command::Baseline(args) => run_baseline(&root, args),
         Command::Episodes(args) => episodes(&root, args),
-        Command::Eval(args) => run_eval(&root, args),
-        Command::Sweep(args) => run_sweep(&root, args),
-        Command::Merge { runs, out, json } => {
-            let m = flexvln::run::merge::merge(&root, &runs, &out)?;
+        Command::Eval(args) => run_eval(&root, cli.data_dir.as_deref(), args),
+        Command::Sweep(args) => run_sweep(&root, cli.data_dir.as_deref(), args),
+        Command::Merge {
+            runs,
+            out,
+            json,
+            force,
+        } => {
+            let m = flexvln::run::merge::merge(&root, &runs, &out, force)?;
             if !m.missing.is_empty() {
                 let shown: Vec<&str> = m.missing.iter().take(5).map(String::as_str).collect();
                 let more = if m.missing.len() > shown.len() { ", …" } else { "" };
@@ -356,19 +382,24 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     "warning: {} of the {} selected episodes are in no run ({}{more}; all listed in {}): the metrics cover the {} that are",
                     m.missing.len(),
                     m.selected,
-                    shown.join(", "),
+                    shown.iter().map(|s| s.escape_debug().to_string()).collect::<Vec<_>>().join(", "),
                     out.join("manifest.json").display(),
                     m.episodes
                 );
             }
             if json {
-                println!("{}", m.metrics);
+                outln!("{}", m.metrics)?;
             } else {
-                println!("{} episodes merged into {}", m.episodes, out.display());
-                println!("metrics: {}", m.metrics);
-                print!("{}", m.ledger.table());
+                outln!("{} episodes merged into {}", m.episodes, out.display())?;
+                outln!("metrics: {}", m.metrics)?;
+                out!("{}", m.ledger.table())?;
             }
-            Ok(ExitCode::SUCCESS)
+            // Episodes in no run: the merge is incomplete (finish or resume the shards).
+            Ok(ExitCode::from(if m.missing.is_empty() {
+                exit::SUCCESS
+            } else {
+                exit::INCOMPLETE
+            }))
         }
         Command::Perceive(args) => {
             let opts = flexvln::run::perceive::PerceiveOptions {
@@ -379,7 +410,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 concurrency: args.concurrency,
             };
             let n = flexvln::run::perceive::perceive(&root, &opts)?;
-            println!("{n} observations written to {}", args.out.display());
+            outln!("{n} observations written to {}", args.out.display())?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Report(args) => report(&root, args),
@@ -398,24 +429,29 @@ fn report(root: &DataRoot, args: ReportArgs) -> Result<ExitCode> {
         plots: args.plots,
         plot_episodes: args.plot_episodes,
     };
-    let r = flexvln::report::build(root, &opts)?;
     let md = args.out.with_extension("md");
     anyhow::ensure!(
         md != args.out,
         "--out {}: give the page a name that does not end in .md",
         args.out.display()
     );
-    write_output(&args.out, r.html.as_bytes())?;
-    write_output(&md, r.markdown.as_bytes())?;
+    // Never into a run, over an input, or over a file without --force; checked before the
+    // (long) build.
+    let inputs: Vec<&Path> = opts.runs.iter().map(PathBuf::as_path).collect();
+    flexvln::run::dir::check_output_file(&args.out, &inputs, args.force)?;
+    flexvln::run::dir::check_output_file(&md, &inputs, args.force)?;
+    let r = flexvln::report::build(root, &opts)?;
+    write_output(&args.out, r.html.as_bytes(), &inputs, args.force)?;
+    write_output(&md, r.markdown.as_bytes(), &inputs, args.force)?;
     let episodes: usize = r.runs.iter().map(|x| x.files.records.len()).sum();
-    println!(
+    outln!(
         "{} run(s), {episodes} episodes, {} plots -> {} and {} ({:.2} s)",
         r.runs.len(),
         r.plots,
         args.out.display(),
         md.display(),
         t.elapsed().as_secs_f64()
-    );
+    )?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -446,6 +482,9 @@ fn score(root: &DataRoot, args: ScoreArgs) -> Result<ExitCode> {
         expand: args.expand,
         allow_missing: args.allow_missing,
     };
+    if let Some(path) = &args.per_episode {
+        flexvln::run::dir::check_output_file(path, &[&args.file], args.force)?;
+    }
     let report = score_file(&ctx, &args.file, opts)?;
     if let Some(path) = &args.per_episode {
         let mut out = String::new();
@@ -453,7 +492,7 @@ fn score(root: &DataRoot, args: ScoreArgs) -> Result<ExitCode> {
             out.push_str(&serde_json::to_string(row)?);
             out.push('\n');
         }
-        write_output(path, out.as_bytes())?;
+        write_output(path, out.as_bytes(), &[&args.file], args.force)?;
     }
     let mut stdout = std::io::stdout().lock();
     if args.json {
@@ -518,7 +557,7 @@ fn run_baseline(root: &DataRoot, args: BaselineArgs) -> Result<ExitCode> {
     let ctx = load_context(root, &args.split)?;
     let entries = baseline::run(&ctx, args.agent, args.seed)?;
     let json = submission::to_json(ctx.dataset, &entries);
-    write_output(&args.out, serde_json::to_string(&json)?.as_bytes())?;
+    write_output(&args.out, serde_json::to_string(&json)?.as_bytes(), &[], args.force)?;
     tracing::info!(entries = entries.len(), out = %args.out.display(), "wrote {:?} baseline", args.agent);
     Ok(ExitCode::SUCCESS)
 }
@@ -532,29 +571,21 @@ fn episodes(root: &DataRoot, args: EpisodesArgs) -> Result<ExitCode> {
         out.push('\n');
     }
     match &args.out {
-        Some(p) => write_output(p, out.as_bytes())?,
+        Some(p) => write_output(p, out.as_bytes(), &[], args.force)?,
         None => std::io::stdout().lock().write_all(out.as_bytes())?,
     }
     Ok(ExitCode::SUCCESS)
 }
 
-/// Write `bytes` to `path` atomically (temp file + rename), or to stdout for `-`.
-fn write_output(path: &Path, bytes: &[u8]) -> Result<()> {
+/// Write `bytes` to `path` by the output rule of `flexvln::run::dir::check_output_file`
+/// (never inside a run, never an input, a new file unless `force`), atomically; or to stdout
+/// for `-`.
+fn write_output(path: &Path, bytes: &[u8], inputs: &[&Path], force: bool) -> Result<()> {
     if path == Path::new("-") {
         std::io::stdout().lock().write_all(bytes)?;
         return Ok(());
     }
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("out")
-    ));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    flexvln::run::dir::write_output_file(path, bytes, inputs, force)?;
     Ok(())
 }
 
@@ -654,9 +685,9 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
             "tokens": report.tokens, "cost_usd": report.cost_usd,
             "rpm_limit": report.rpm_limit, "tpm_limit": report.tpm_limit, "errors": report.errors,
         });
-        println!("{v}");
+        outln!("{v}")?;
     } else {
-        print!("{report}");
+        out!("{report}")?;
     }
     Ok(if report.failed == 0 {
         ExitCode::SUCCESS
@@ -669,9 +700,9 @@ fn llm_ledger(file: &Path, json: bool) -> Result<ExitCode> {
     let records = flexvln::llm::Ledger::read(file)?;
     let summary = flexvln::llm::LedgerSummary::from_records(&records);
     if json {
-        println!("{}", serde_json::to_string(&summary)?);
+        outln!("{}", serde_json::to_string(&summary)?)?;
     } else {
-        print!("{}", summary.table());
+        out!("{}", summary.table())?;
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -692,7 +723,7 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
         cfg.responder = Responder::from_fn(flexvln::agents::flexvln::scripted::reply);
     }
     let server = MockServer::spawn_on(cfg, args.port)?;
-    println!("{}", server.base_url());
+    outln!("{}", server.base_url())?;
     std::io::stdout().flush()?;
     // Serve until killed.
     loop {
@@ -700,7 +731,29 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
     }
 }
 
-fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
+/// The data root of a resume: `--data-dir` when given, else the one the run (or sweep)
+/// stored, else the usual resolution.
+fn resume_root(root: &DataRoot, flag: Option<&Path>, stored: Option<&Path>) -> DataRoot {
+    match (flag, stored) {
+        (None, Some(p)) if p.is_dir() => DataRoot::at(p),
+        _ => root.clone(),
+    }
+}
+
+/// What a run's end means for the user, and the exit code it gives.
+fn report_end(end: &flexvln::run::RunEnd, what: &str, resume: &str) -> u8 {
+    use flexvln::run::RunEnd;
+    match end {
+        RunEnd::Complete => {}
+        RunEnd::Incomplete { not_run } => eprintln!(
+            "incomplete: {not_run} selected episodes have no outcome (they failed on infrastructure; see failures.jsonl): `{resume}` runs them"
+        ),
+        RunEnd::Stopped(cause) => eprintln!("{what} stopped by {cause}; `{resume}` continues it"),
+    }
+    exit::code(end)
+}
+
+fn run_eval(root: &DataRoot, data_flag: Option<&Path>, args: EvalArgs) -> Result<ExitCode> {
     let progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut opts = match (&args.resume, &args.config) {
         (Some(dir), _) => flexvln::run::EvalOptions::resuming(dir)?,
@@ -723,54 +776,67 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
         }
         (None, None) => anyhow::bail!("give --config FILE or --resume RUN_DIR"),
     };
-    opts.concurrency = args.concurrency;
-    opts.max_usd = args.max_usd;
+    // A flag replaces what the run stored (the resume logs the change).
+    if args.concurrency.is_some() {
+        opts.concurrency = args.concurrency;
+    }
+    if args.max_usd.is_some() {
+        opts.max_usd = args.max_usd;
+    }
     opts.progress = progress;
     if args.resume.is_none() {
         opts.shard = shard_of(args.shard.as_deref())?;
     }
-    let s = flexvln::run::eval(root, &opts)?;
+    let root = resume_root(root, data_flag, opts.data_dir.as_deref());
+    let s = flexvln::run::eval(&root, &opts)?;
     if args.json {
-        println!("{}", s.metrics);
+        outln!("{}", s.metrics)?;
     } else {
         let t = &s.ledger.total;
-        println!("{} episodes in {:.1} s -> {}", s.episodes, s.wall_s, s.out.display());
-        println!("metrics: {}", s.metrics);
-        println!("end reasons: {:?}", s.end_reasons);
+        outln!(
+            "{} of {} episodes in {:.1} s -> {}",
+            s.episodes,
+            s.selected,
+            s.wall_s,
+            s.out.display()
+        )?;
+        outln!("metrics: {}", s.metrics)?;
+        outln!("end reasons: {:?}", s.end_reasons)?;
         if s.model_restarts > 0 {
-            println!("model actors restarted {} time(s)", s.model_restarts);
+            outln!("model actors restarted {} time(s)", s.model_restarts)?;
         }
         if s.engine_restarts > 0 {
-            println!("local engines restarted {} time(s) after a crash", s.engine_restarts);
+            outln!("local engines restarted {} time(s) after a crash", s.engine_restarts)?;
         }
-        println!(
+        outln!(
             "LLM: {} calls ({} cache hits), {} tokens, ${:.4}, {:.1} s inference",
             t.calls,
             t.cache_hits,
             t.total_tokens(),
             t.cost_usd,
             t.inference_s
-        );
+        )?;
         let n = s.episodes.max(1) as f64;
-        println!(
+        outln!(
             "per episode: {:.1} LLM calls, {:.0} tokens, {:.1} s each ({:.1} s of run time per episode with {} in flight)",
             t.calls as f64 / n,
             t.total_tokens() as f64 / n,
             s.mean_episode_s,
             s.wall_s / n,
             s.concurrency
-        );
+        )?;
         if t.cost_usd == 0.0 && t.calls > t.cache_hits {
-            println!(
+            outln!(
                 "cost: $0 (no prices are configured for these models: a local engine costs only its machine time)"
-            );
+            )?;
         }
-        print!("{}", s.ledger.table());
+        out!("{}", s.ledger.table())?;
     }
-    Ok(ExitCode::SUCCESS)
+    let resume = format!("flexvln eval --resume {}", s.out.display());
+    Ok(ExitCode::from(report_end(&s.end, "the run", &resume)))
 }
 
-fn run_sweep(root: &DataRoot, args: SweepArgs) -> Result<ExitCode> {
+fn run_sweep(root: &DataRoot, data_flag: Option<&Path>, args: SweepArgs) -> Result<ExitCode> {
     use flexvln::run::sweep::{self, SweepOptions};
     let mut opts = match (&args.resume, &args.file) {
         (Some(dir), _) => SweepOptions::resuming(dir)?,
@@ -789,46 +855,47 @@ fn run_sweep(root: &DataRoot, args: SweepArgs) -> Result<ExitCode> {
         }
         (None, None) => anyhow::bail!("give SWEEP.toml or --resume SWEEP_DIR"),
     };
-    opts.concurrency = args.concurrency;
-    opts.max_usd = args.max_usd;
+    if args.concurrency.is_some() {
+        opts.concurrency = args.concurrency;
+    }
+    if args.max_usd.is_some() {
+        opts.max_usd = args.max_usd;
+    }
     opts.progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let root = resume_root(root, data_flag, opts.data_dir.as_deref());
     if args.dry_run {
-        let (s, rows) = sweep::plan(root, &opts)?;
+        let (s, rows) = sweep::plan(&root, &opts)?;
         if args.json {
-            println!("{}", serde_json::json!({"name": s.name, "out": opts.out, "runs": rows}));
+            outln!("{}", serde_json::json!({"name": s.name, "out": opts.out, "runs": rows}))?;
         } else {
-            println!("sweep `{}`: {} runs -> {}", s.name, rows.len(), opts.out.display());
-            print!("{}", sweep::plan_table(&rows));
+            outln!("sweep `{}`: {} runs -> {}", s.name, rows.len(), opts.out.display())?;
+            out!("{}", sweep::plan_table(&rows))?;
             let models: Vec<String> = s.llm.models.iter().map(|(k, m)| format!("{k} ({})", m.model)).collect();
-            println!(
+            outln!(
                 "one gateway for all runs: {}; cache {:?} at {}",
                 models.join(", "),
                 s.llm.cache.mode,
                 s.llm.cache.dir.display()
-            );
+            )?;
         }
         return Ok(ExitCode::SUCCESS);
     }
-    let s = sweep::sweep(root, &opts)?;
+    let s = sweep::sweep(&root, &opts)?;
     if args.json {
-        println!("{}", serde_json::to_string(&s)?);
+        outln!("{}", serde_json::to_string(&s)?)?;
     } else {
-        println!(
+        outln!(
             "sweep `{}`: {} runs in {:.1} s -> {} ({} calls to the provider this session)",
             s.name,
             s.rows.len(),
             s.wall_s,
             s.out.display(),
             s.provider_calls
-        );
-        print!("{}", s.table());
+        )?;
+        out!("{}", s.table())?;
     }
-    let incomplete = s.rows.iter().any(|r| r.status == "stopped" || r.status == "failed");
-    Ok(if incomplete {
-        ExitCode::FAILURE
-    } else {
-        ExitCode::SUCCESS
-    })
+    let resume = format!("flexvln sweep --resume {}", s.out.display());
+    Ok(ExitCode::from(report_end(&s.end, "the sweep", &resume)))
 }
 
 /// `--agent` values of `flexvln baseline`.

@@ -50,6 +50,11 @@ impl PromptSet {
         })
     }
 
+    /// The directory the prompts were loaded from.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
     /// The prompt directory of this checkout (`$FLEXVLN_PROMPTS`, else `./prompts`, else the
     /// crate's own).
     pub fn default_dir() -> PathBuf {

@@ -262,7 +262,7 @@ fn a_real_run_is_reported_and_the_page_loads_in_headless_chromium_with_its_plots
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    let budget = records.iter().filter(|r| r.end_reason == "planner_budget").count();
+    let budget = records.iter().filter(|r| r.end_reason == flexvln::agents::EndReason::PlannerBudget).count();
     if budget > 0 {
         assert!(
             outcomes.contains(&format!("| planner call budget spent (planner_budget) | {budget} (")),

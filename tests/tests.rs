@@ -14,6 +14,7 @@ mod followers;
 mod llm;
 mod metrics;
 mod official;
+mod parsers;
 mod pipeline;
 mod rate_limits;
 mod render;

@@ -23,7 +23,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use crate::actors::supervision::{ask_actor, supervised_basics, InjectPanic, ModelError, Restarts};
+use crate::actors::supervision::{ask_actor, guarded_async, supervised_basics, InjectPanic, ModelError, Restarts};
 use crate::agents::flexvln::followers::ensemble::{Follower, FollowerInput, Proposal};
 use crate::agents::flexvln::followers::http::{HttpFollowerClient, StepAt};
 use crate::benchmark::objects::ObjectIndex;
@@ -243,12 +243,12 @@ impl Supervised for HttpFollowerActor {
 }
 
 impl Handler<Follow> for HttpFollowerActor {
-    type Result = ResponseFuture<Result<Proposal, ModelError>>;
+    type Result = ResponseActFuture<Self, Result<Proposal, ModelError>>;
     fn handle(&mut self, m: Follow, _: &mut Self::Context) -> Self::Result {
         let client = self.client.clone();
         let graph = self.graphs.get(&m.scan).cloned();
         let url = self.url.clone();
-        Box::pin(async move {
+        guarded_async("HTTP follower", async move {
             let client = client.ok_or_else(|| ModelError::Failed(format!("follower {url}: no HTTP client")))?;
             let g = graph.ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
             let start = m.visited.first().copied().unwrap_or(m.current);
@@ -274,16 +274,18 @@ pub struct EndEpisode {
 }
 
 impl Handler<EndEpisode> for HttpFollowerActor {
-    type Result = ResponseFuture<()>;
+    type Result = ResponseActFuture<Self, ()>;
     fn handle(&mut self, m: EndEpisode, _: &mut Self::Context) -> Self::Result {
         let client = self.client.clone();
-        Box::pin(async move {
+        let closed = guarded_async::<Self, ()>("HTTP follower", async move {
             if let Some(c) = client {
                 if let Err(e) = c.end(&m.episode).await {
                     tracing::warn!("{e}");
                 }
             }
-        })
+            Ok(())
+        });
+        Box::pin(closed.map(|_, _, _| ()))
     }
 }
 

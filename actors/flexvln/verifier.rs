@@ -9,7 +9,7 @@ use actix::prelude::*;
 use std::sync::Arc;
 
 use crate::actors::gateway::{chat, LlmGatewayActor};
-use crate::actors::supervision::{supervised_basics, ModelError};
+use crate::actors::supervision::{guarded_async, supervised_basics, ModelError};
 use crate::llm::reask::ask_parsed;
 use crate::llm::ChatRequest;
 
@@ -63,10 +63,11 @@ impl Supervised for VerifierActor {
 
 /// The reply keeps its `AskError` (a fatal gateway error must stop the run).
 impl<T: Send + 'static> Handler<AskModel<T>> for VerifierActor {
-    type Result = ResponseFuture<Result<T, ModelError>>;
+    type Result = ResponseActFuture<Self, Result<T, ModelError>>;
     fn handle(&mut self, m: AskModel<T>, _: &mut Self::Context) -> Self::Result {
         let gw = self.gateway.clone();
-        Box::pin(async move {
+        // A panic in the parser (or anywhere in the ask) stops the actor; it is restarted.
+        guarded_async("verifier", async move {
             let send = move |q| {
                 let gw = gw.clone();
                 async move { chat(&gw, q).await }

@@ -16,7 +16,7 @@ pub mod flexvln;
 pub mod record;
 
 pub use baseline::{BaselineAgent, BaselineError};
-pub use record::{EndReason, EpisodeRecord, MoveRecord, PlanRecord};
+pub use record::{EndReason, EpisodeRecord, FailureClass, MoveRecord, PlanRecord};
 
 use futures::future::LocalBoxFuture;
 
@@ -25,8 +25,10 @@ use crate::benchmark::Episode;
 /// An agent started for one run: its rooms, their model actors and whatever they share
 /// across the run's episodes (memos). Runs inside the run's actix system.
 pub trait Agent: Send + Sync {
-    /// Walk one episode to its record. Never fails: an error ends the episode with a reason
-    /// ([`EndReason::Error`], or [`EndReason::Fatal`] when the whole run must stop).
+    /// Walk one episode to its record. Never fails: an error ends the episode with the
+    /// reason of its [`FailureClass`] ([`EndReason::Error`] for the agent's own failure,
+    /// [`EndReason::Infrastructure`] for an outage or a missing input, [`EndReason::Fatal`]
+    /// when the whole run must stop); the run layer records only outcomes.
     fn episode(&self, episode: Episode) -> LocalBoxFuture<'static, EpisodeRecord>;
     /// Restarts of the agent's supervised model actors so far (the run summary counts them).
     fn restarts(&self) -> LocalBoxFuture<'static, u32>;

@@ -6,9 +6,11 @@ use serde::{Deserialize, Serialize};
 use crate::benchmark::submission::{Entry, Step};
 use crate::benchmark::Episode;
 
-/// Why an episode ended. An outage, a timeout or a missing file is never a navigation
-/// outcome: it is `error` (the episode failed) or `fatal` (the run must stop; `--resume`
-/// runs the episode again).
+/// Why an episode ended. The first four are *outcomes* of the agent: recorded in
+/// `episodes.jsonl` and scored. An outage, a timeout, a missing file is never an outcome: it
+/// is `infrastructure` (the episode runs again on `--resume`; consecutive ones trip the
+/// circuit breaker), `fatal` or `budget` (the run must stop); none of them is recorded as an
+/// outcome or scored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EndReason {
@@ -18,10 +20,41 @@ pub enum EndReason {
     PlannerBudget,
     /// The global cap on moves was reached.
     StepCap,
-    /// A fatal error (bad key, no quota, the run's budget): the run stops.
-    Fatal,
-    /// The episode failed (an unusable reply after re-asks, a model's own failure, a bug).
+    /// The agent failed on its own: a reply still unusable after the re-asks (the model's
+    /// answer, not an outage).
     Error,
+    /// Not an outcome: the infrastructure failed (a provider down, timeouts, 5xx or 429
+    /// beyond the retry policy, a follower server down, a missing input file, a bug).
+    Infrastructure,
+    /// Not an outcome: a fatal error (bad key, no quota, unknown model); the run stops.
+    Fatal,
+    /// Not an outcome: the budget (`--max-usd`, `llm.max_usd`) was reached; the run stops.
+    Budget,
+}
+
+/// What kind of failure ended an episode early (see [`EndReason`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum FailureClass {
+    /// The agent's own failure: an outcome ([`EndReason::Error`]), scored.
+    Agent,
+    /// An outage or a missing input: not an outcome, run again.
+    Infrastructure,
+    /// The run must stop: not an outcome, run again after the cause is fixed.
+    Fatal,
+    /// The budget was reached: not an outcome, the run stops.
+    Budget,
+}
+
+impl FailureClass {
+    /// The end reason of an episode that failed this way.
+    pub fn end_reason(self) -> EndReason {
+        match self {
+            FailureClass::Agent => EndReason::Error,
+            FailureClass::Infrastructure => EndReason::Infrastructure,
+            FailureClass::Fatal => EndReason::Fatal,
+            FailureClass::Budget => EndReason::Budget,
+        }
+    }
 }
 
 impl EndReason {
@@ -31,9 +64,16 @@ impl EndReason {
             EndReason::Finished => "finished",
             EndReason::PlannerBudget => "planner_budget",
             EndReason::StepCap => "step_cap",
-            EndReason::Fatal => "fatal",
             EndReason::Error => "error",
+            EndReason::Infrastructure => "infrastructure",
+            EndReason::Fatal => "fatal",
+            EndReason::Budget => "budget",
         }
+    }
+
+    /// Whether the episode ended with an outcome of the agent (recorded and scored).
+    pub fn is_outcome(self) -> bool {
+        !matches!(self, EndReason::Infrastructure | EndReason::Fatal | EndReason::Budget)
     }
 }
 
@@ -43,11 +83,6 @@ impl std::fmt::Display for EndReason {
     }
 }
 
-impl PartialEq<&str> for EndReason {
-    fn eq(&self, other: &&str) -> bool {
-        self.as_str() == *other
-    }
-}
 
 /// A move made while following a guidance.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

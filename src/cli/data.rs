@@ -4,6 +4,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+
+use super::{out, outln};
 use flexvln::data::{
     check, fetch, DataError, FetchOptions, Group, BASE_URL_ENV, DEFAULT_BASE_URL, DEFAULT_CONCURRENCY,
 };
@@ -79,7 +81,7 @@ fn parse_concurrency(s: &str) -> Result<usize, String> {
 /// Run a `data` subcommand against `root`. Prints the summary (fetch) or table
 /// (check) to stdout; returns a failing exit code when any file failed / is missing,
 /// corrupt or invalid.
-pub fn run(cmd: DataCommand, root: &DataRoot) -> Result<ExitCode, DataError> {
+pub fn run(cmd: DataCommand, root: &DataRoot) -> anyhow::Result<ExitCode> {
     match cmd {
         DataCommand::Fetch(a) => {
             let mut opts = FetchOptions::new(a.dest.unwrap_or_else(|| root.path().to_path_buf()));
@@ -89,7 +91,7 @@ pub fn run(cmd: DataCommand, root: &DataRoot) -> Result<ExitCode, DataError> {
             opts.retries = a.retries;
             opts.quiet = a.quiet;
             let report = fetch(&opts)?;
-            print!("{report}");
+            out!("{report}")?;
             Ok(if report.is_success() {
                 ExitCode::SUCCESS
             } else {
@@ -102,9 +104,9 @@ pub fn run(cmd: DataCommand, root: &DataRoot) -> Result<ExitCode, DataError> {
             if a.json {
                 let text = serde_json::to_string_pretty(&report.to_json())
                     .map_err(|e| DataError::Setup(format!("cannot serialise the report: {e}")))?;
-                println!("{text}");
+                outln!("{text}")?;
             } else {
-                print!("{report}");
+                out!("{report}")?;
             }
             Ok(if report.is_ok() {
                 ExitCode::SUCCESS

@@ -2,6 +2,8 @@
 //! `scripts/train_followers.py`), and a quick sequential check of a model on a split.
 
 use clap::{Args, Subcommand};
+
+use super::outln;
 use rand::SeedableRng;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -26,6 +28,9 @@ pub enum FollowerCliError {
     Model(#[from] follower_model::FollowerModelError),
     #[error("{0}")]
     Other(String),
+    /// Writing to stdout failed (a closed pipe ends the command quietly).
+    #[error(transparent)]
+    Stdout(#[from] std::io::Error),
 }
 
 #[derive(Subcommand)]
@@ -160,7 +165,7 @@ pub fn run(cmd: FollowerCommand, root: &DataRoot) -> Result<(), FollowerCliError
             };
             let summary =
                 dataset::write(&ctx.graphs, &world, &spec, &episodes, &a.out, opts).map_err(FollowerCliError::Other)?;
-            println!("{}", serde_json::to_string(&summary).unwrap_or_default());
+            outln!("{}", serde_json::to_string(&summary).unwrap_or_default())?;
             Ok(())
         }
         FollowerCommand::Serve(a) => {
@@ -185,7 +190,7 @@ pub fn run(cmd: FollowerCommand, root: &DataRoot) -> Result<(), FollowerCliError
             let listener = std::net::TcpListener::bind(("127.0.0.1", a.port))
                 .map_err(|e| FollowerCliError::Other(format!("binding 127.0.0.1:{}: {e}", a.port)))?;
             let addr = listener.local_addr().map(|a| a.to_string()).unwrap_or_default();
-            println!("listening on http://{addr}");
+            outln!("listening on http://{addr}")?;
             use std::io::Write;
             let _ = std::io::stdout().flush();
             flexvln::agents::flexvln::followers::http::serve(listener, model, world, Arc::new(graphs))
@@ -242,7 +247,7 @@ pub fn run(cmd: FollowerCommand, root: &DataRoot) -> Result<(), FollowerCliError
             let mut j = report.to_json();
             j["model"] = model.meta.name.clone().into();
             j["us_per_step"] = (elapsed.as_secs_f64() * 1e6 / steps.max(1) as f64).into();
-            println!("{}", serde_json::to_string(&j).unwrap_or_default());
+            outln!("{}", serde_json::to_string(&j).unwrap_or_default())?;
             Ok(())
         }
     }

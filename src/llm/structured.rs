@@ -124,6 +124,13 @@ pub fn one_of(values: &[&str]) -> Value {
     json!({"type": "string", "enum": values})
 }
 
+/// `s` without its leading `label`, compared ignoring ASCII case; `None` when `s` does not
+/// start with it. Never slices inside a character (a reply may start with any script).
+pub fn strip_label<'a>(s: &'a str, label: &str) -> Option<&'a str> {
+    let head = s.get(..label.len())?;
+    head.eq_ignore_ascii_case(label).then(|| &s[label.len()..])
+}
+
 /// The JSON object a reply holds: the whole reply, or the first `{...}` block of it (some
 /// backends wrap JSON in a Markdown fence or add a sentence). `None` when the reply does not
 /// look like JSON at all, so that free-text parsing can take over.

@@ -17,7 +17,12 @@
 //! subset = "all"             # all | ablation100 (10 scenes x 10 episodes, seeded by `seed`)
 //! mode = "flexvln"            # flexvln: the pipeline; follower: the followers alone, no LLM ("IF only")
 //! instructions = "default"    # default: the dataset's; fine: REVERIE instructions_l (R2R-style)
+//! breaker_consecutive_failures = 5  # stop after this many episodes in a row failed on infrastructure (0: never)
+//! stop_grace_s = 30           # after SIGINT/SIGTERM, seconds the episodes in flight may still finish
 //! ```
+//!
+//! The last two change when a run stops, never what an episode sends: they are left out of
+//! the experiment's hash, and a resume may change them.
 //!
 //! # `extends`
 //!
@@ -52,6 +57,12 @@ fn d_concurrency() -> usize {
 fn d_max_steps() -> usize {
     30
 }
+fn d_breaker() -> u32 {
+    5
+}
+fn d_grace() -> f64 {
+    30.0
+}
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -75,6 +86,13 @@ pub struct RunConfig {
     /// `default` or `fine` (REVERIE `instructions_l`).
     #[serde(default)]
     pub instructions: InstructionSource,
+    /// The circuit breaker: stop after this many consecutive episodes that failed on
+    /// infrastructure (an outage, a missing input); 0 never stops.
+    #[serde(default = "d_breaker")]
+    pub breaker_consecutive_failures: u32,
+    /// After SIGINT or SIGTERM, how many seconds the episodes in flight may still finish.
+    #[serde(default = "d_grace")]
+    pub stop_grace_s: f64,
 }
 
 fn d_dataset() -> DatasetName {
@@ -113,6 +131,8 @@ impl Default for RunConfig {
             subset: Default::default(),
             mode: RunMode::Flexvln,
             instructions: InstructionSource::Default,
+            breaker_consecutive_failures: d_breaker(),
+            stop_grace_s: d_grace(),
         }
     }
 }
@@ -172,9 +192,11 @@ impl ExperimentConfig {
 
     /// SHA-256 of the effective experiment (every key with its value, defaults included, as
     /// the manifest's `config` holds it): the same for two files that say the same, different
-    /// when a file it extends changes.
+    /// when a file it extends changes. The keys that only say when a run stops
+    /// (`run.breaker_consecutive_failures`, `run.stop_grace_s`) are left out.
     pub fn sha256(&self) -> String {
-        let canonical = serde_json::to_vec(&serde_json::to_value(self).unwrap_or_default()).unwrap_or_default();
+        let value = super::dir::manifest::without_operational(&serde_json::to_value(self).unwrap_or_default());
+        let canonical = serde_json::to_vec(&value).unwrap_or_default();
         hex::encode(Sha256::digest(&canonical))
     }
 
@@ -205,6 +227,9 @@ impl ExperimentConfig {
         }
         if self.run.max_steps == 0 {
             return Err(bad("run.max_steps", "a positive number of moves".into()));
+        }
+        if !(self.run.stop_grace_s.is_finite() && self.run.stop_grace_s >= 0.0) {
+            return Err(bad("run.stop_grace_s", "a non-negative number of seconds".into()));
         }
         if self.planner.max_calls == 0 {
             return Err(bad("planner.max_calls", "at least 1".into()));

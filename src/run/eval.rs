@@ -11,20 +11,27 @@ use super::session::{Session, SessionPlan};
 use super::EvalError;
 use crate::datadir::DataRoot;
 use crate::llm::cache::ResponseCache;
+use crate::prompts::PromptSet;
 
-/// Run the evaluation. Blocks; runs its own actix system (a [`Session`] of one run).
+/// Run the evaluation. Blocks; runs its own actix system (a [`Session`] of one run). The
+/// summary's [`super::RunEnd`] says whether every selected episode has an outcome.
 pub fn eval(root: &DataRoot, opts: &EvalOptions) -> Result<EvalSummary, EvalError> {
-    let mut shared = SharedData::new(root)?;
-    let run = prepare(&mut shared, opts, None)?;
+    let prompts_dir = opts.prompts_dir.clone().unwrap_or_else(PromptSet::default_dir);
+    let mut shared = SharedData::with_prompts(root, &prompts_dir)?;
+    let run = prepare(&mut shared, opts, None, None)?;
     let llm = run.config.llm.clone();
+    let (breaker, grace) = SessionPlan::stop_settings(&[&run.config.run]);
     let plan = SessionPlan {
-        cache: Arc::new(ResponseCache::new(llm.cache.mode, llm.cache.dir.clone())),
+        cache: Arc::new(ResponseCache::new(llm.cache.mode, run.cache_dir.clone())),
         spend: run.ledger.clone(),
         max_usd: opts.max_usd,
         limit_share: opts.shard.map(|(_, n)| n as u32),
-        concurrency: opts.concurrency.unwrap_or(run.config.run.concurrency).max(1),
+        concurrency: run.concurrency,
         progress: opts.progress,
         chaos: opts.chaos,
+        breaker,
+        grace,
+        resume_hint: format!("flexvln eval --resume {}", run.out.display()),
         llm,
     };
     let mut outcomes = Session::run(&shared, vec![run], plan)?;

@@ -8,11 +8,12 @@
 //! recomputed from the per-episode records and ledger rows (never averaged from the shards'
 //! own summaries); selected episodes that no run finished are counted and listed, not hidden.
 
-use serde_json::json;
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
-use super::dir::{differences, manifest_episodes, read_episode_records, read_manifest, write_atomic, write_results};
+use super::dir::{
+    check_records, read_records_readonly, resolved, write_results, DirKind, Manifest, Purpose, RunDir,
+};
 use super::EvalError;
 use crate::agents::EpisodeRecord;
 use crate::benchmark::score::ScoringContext;
@@ -31,24 +32,37 @@ pub struct MergeSummary {
     pub missing: Vec<String>,
 }
 
-/// What makes two runs the same experiment.
-const SAME: [&str; 5] = ["config_sha256", "prompts", "models", "dataset", "split"];
-
-pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSummary, EvalError> {
+/// Join `runs` into `out`. `out` must be new (or an empty directory); `force` lets it
+/// replace an earlier merge's output (never a run of `eval`, a locked directory, or one that
+/// holds an input). Nothing is written when a run does not belong, and the inputs are only
+/// read.
+pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path, force: bool) -> Result<MergeSummary, EvalError> {
     let Some(first) = runs.first() else {
         return Err(EvalError::Selection("merge needs at least one run directory".into()));
     };
-    let base = read_manifest(first)?;
+    // The output is none of the inputs, and holds none; no input holds it.
+    let out_r = resolved(out);
+    for r in runs {
+        let r_r = resolved(r);
+        if r_r == out_r || out_r.starts_with(&r_r) || r_r.starts_with(&out_r) {
+            return Err(super::dir::DirError::IsInput {
+                path: out.to_path_buf(),
+                input: format!("or holds, or is inside, the run {} (merge into a new directory)", r.display()),
+            }
+            .into());
+        }
+    }
+    let base = Manifest::read(first)?;
     let mut records: Vec<EpisodeRecord> = Vec::new();
     let mut calls = Vec::new();
     let mut seen: HashSet<String> = HashSet::new();
     let mut shards = Vec::new();
-    let base_ids: HashSet<String> = manifest_episodes(&base).unwrap_or_default().into_iter().collect();
+    let base_ids: HashSet<&str> = base.episodes.iter().map(String::as_str).collect();
     let mut selection: Vec<String> = Vec::new();
     let mut selected: HashSet<String> = HashSet::new();
     for dir in runs {
-        let m = read_manifest(dir)?;
-        let differ = differences(&m, &base, &SAME);
+        let m = Manifest::read(dir)?;
+        let differ = m.differences(&base, Purpose::Merge);
         if !differ.is_empty() {
             return Err(EvalError::Selection(format!(
                 "{}: not a shard of the same run as {}: {} differ",
@@ -57,39 +71,44 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
                 differ.join(", ")
             )));
         }
-        let ids = manifest_episodes(&m).unwrap_or_default();
-        if m["selection_sha256"] != base["selection_sha256"] {
+        if m.selection_sha256 != base.selection_sha256 {
             // Not a shard: a part, if it selected only episodes the first run selected.
-            if let Some(other) = ids.iter().find(|id| !base_ids.contains(*id)) {
+            if let Some(other) = m.episodes.iter().find(|id| !base_ids.contains(id.as_str())) {
                 return Err(EvalError::Selection(format!(
-                    "{}: not a shard of the same run as {}: selection_sha256 differs, and its episode {other} is not among the {} episodes {} selected",
+                    "{}: not a shard of the same run as {}: selection_sha256 differs, and its episode {} is not among the {} episodes {} selected",
                     dir.display(),
                     first.display(),
+                    other.escape_debug(),
                     base_ids.len(),
                     first.display()
                 )));
             }
-        } else if m["shard"]["count"] != base["shard"]["count"] {
+        } else if m.shard.map(|s| s.count) != base.shard.map(|s| s.count) {
+            let count = |m: &Manifest| m.shard.map(|s| s.count.to_string()).unwrap_or_else(|| "null".into());
             return Err(EvalError::Selection(format!(
                 "{}: shard count {} differs from {}'s {}",
                 dir.display(),
-                m["shard"]["count"],
+                count(&m),
                 first.display(),
-                base["shard"]["count"]
+                count(&base)
             )));
         }
-        for id in ids {
+        for id in &m.episodes {
             if selected.insert(id.clone()) {
-                selection.push(id);
+                selection.push(id.clone());
             }
         }
-        shards.push(m["shard"].clone());
-        for r in read_episode_records(&dir.join("episodes.jsonl"))? {
+        shards.push(m.shard);
+        // Read only: a shard still running (or killed) is not repaired here.
+        let path = dir.join("episodes.jsonl");
+        let parsed = read_records_readonly(&path)?;
+        check_records(&path, &parsed, &m.episodes)?;
+        for r in parsed.records.into_iter().filter(super::dir::is_outcome) {
             if !seen.insert(r.instr_id.clone()) {
                 return Err(EvalError::Selection(format!(
                     "{}: episode {} is also in another shard",
                     dir.display(),
-                    r.instr_id
+                    r.instr_id.escape_debug()
                 )));
             }
             records.push(r);
@@ -99,43 +118,47 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
             calls.extend(Ledger::read(&ledger)?);
         }
     }
-    let dataset: crate::benchmark::DatasetKind = base["dataset"]
-        .as_str()
-        .unwrap_or("")
-        .parse()
-        .map_err(EvalError::Selection)?;
-    let split = base["split"].as_str().unwrap_or("").to_string();
-    let scoring = ScoringContext::load(root, dataset, &split)?;
-    std::fs::create_dir_all(out).map_err(|e| EvalError::Io {
-        path: out.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    let metrics = write_results(
-        &scoring,
-        &mut records,
-        base["config"]["perception"]["source"] != "precomputed",
-        out,
-    )?;
-    let lines = |it: &mut dyn Iterator<Item = String>| it.map(|l| l + "\n").collect::<String>();
-    write_atomic(
-        &out.join("episodes.jsonl"),
-        lines(&mut records.iter().filter_map(|r| serde_json::to_string(r).ok())).as_bytes(),
-    )?;
-    write_atomic(
-        &out.join("ledger.jsonl"),
-        lines(&mut calls.iter().filter_map(|c| serde_json::to_string(c).ok())).as_bytes(),
-    )?;
-    let mut manifest = base.clone();
-    manifest["shard"] = serde_json::Value::Null;
-    manifest["merged_from"] = json!(runs.iter().map(|r| r.display().to_string()).collect::<Vec<_>>());
-    manifest["merged_shards"] = json!(shards);
-    manifest["episodes"] = json!(records.iter().map(|r| r.instr_id.clone()).collect::<Vec<_>>());
-    let missing: Vec<String> = selection.iter().filter(|id| !seen.contains(*id)).cloned().collect();
-    manifest["missing_episodes"] = json!(missing);
-    write_atomic(
-        &out.join("manifest.json"),
-        serde_json::to_vec_pretty(&manifest).unwrap_or_default().as_slice(),
-    )?;
+    let dataset = base.dataset_kind()?;
+    let scoring = ScoringContext::load(root, dataset, &base.split)?;
+    let target = match RunDir::create(out, DirKind::Merge, None) {
+        Ok(d) => d,
+        Err(super::dir::DirError::Exists { .. }) if force => RunDir::replace_merge(out, runs)?,
+        Err(e) => return Err(e.into()),
+    };
+    let written = (|| {
+        let metrics = write_results(
+            &scoring,
+            &mut records,
+            selection.len(),
+            base.oracle_perception(),
+            target.path(),
+        )?;
+        let lines = |it: &mut dyn Iterator<Item = String>| it.map(|l| l + "\n").collect::<String>();
+        target.write(
+            "episodes.jsonl",
+            lines(&mut records.iter().filter_map(|r| serde_json::to_string(r).ok())).as_bytes(),
+        )?;
+        target.write(
+            "ledger.jsonl",
+            lines(&mut calls.iter().filter_map(|c| serde_json::to_string(c).ok())).as_bytes(),
+        )?;
+        let mut manifest = base.clone();
+        manifest.shard = None;
+        manifest.merged_from = Some(runs.iter().map(|r| resolved(r)).collect());
+        manifest.merged_shards = Some(shards.clone());
+        manifest.episodes = records.iter().map(|r| r.instr_id.clone()).collect();
+        let missing: Vec<String> = selection.iter().filter(|id| !seen.contains(*id)).cloned().collect();
+        manifest.missing_episodes = Some(missing.clone());
+        target.write_manifest(&manifest)?;
+        Ok::<_, EvalError>((metrics, missing))
+    })();
+    let (metrics, missing) = match written {
+        Ok(w) => w,
+        Err(e) => {
+            target.abandon();
+            return Err(e);
+        }
+    };
     Ok(MergeSummary {
         episodes: records.len(),
         metrics,

@@ -2,7 +2,9 @@
 //!
 //! - [`config`]: the experiment file ([`config::ExperimentConfig`], `extends`, the
 //!   effective experiment's hash).
-//! - [`dir`]: the run directory's files (manifest, records, submission, metrics).
+//! - [`dir`]: the run directory: claimed exclusively, locked, its typed manifest, records
+//!   and results written atomically; the one rule for what a command may write where.
+//! - [`preflight`]: the setup checks made before a run directory is claimed.
 //! - [`prepare`]: a run made ready (episodes chosen, manifest written, resume read back) and
 //!   finished (submission, metrics); [`prepare::SharedData`], what a session's runs load once.
 //! - [`runtime`]: [`runtime::Runtime`], the one way to start and stop what runs need: local
@@ -18,17 +20,21 @@
 pub mod config;
 pub mod dir;
 pub mod eval;
+pub mod exit;
 pub mod merge;
 pub mod perceive;
+pub mod preflight;
 pub mod prepare;
 pub mod runtime;
 pub mod session;
 pub mod sweep;
 
 pub use config::ExperimentConfig;
-pub use dir::{parse_episode_records, read_episode_records, submission_entries, ParsedRecords, ORACLE_NOTE};
+pub use dir::{parse_episode_records, read_episode_records, submission_entries, DirError, ParsedRecords, ORACLE_NOTE};
 pub use eval::eval;
-pub use prepare::{check_limiters, prepare, ChaosPlan, EvalOptions, EvalSummary, PreparedRun, SharedData};
+pub use prepare::{
+    check_limiters, prepare, ChaosPlan, EvalOptions, EvalSummary, PreparedRun, RunEnd, SharedData, StopCause,
+};
 
 use std::path::{Path, PathBuf};
 
@@ -50,6 +56,8 @@ pub enum EvalError {
     Graph(#[from] crate::env::GraphError),
     #[error(transparent)]
     Engine(#[from] crate::llm::engine::EngineError),
+    #[error(transparent)]
+    Dir(#[from] DirError),
     #[error("{0}")]
     Embedding(String),
     #[error("{path}: {message}")]
@@ -58,6 +66,7 @@ pub enum EvalError {
     Selection(String),
 }
 
+#[allow(dead_code)]
 fn io(path: &Path, e: impl std::fmt::Display) -> EvalError {
     EvalError::Io {
         path: path.to_path_buf(),

@@ -8,7 +8,6 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use super::config::ExperimentConfig;
-use super::dir::write_atomic;
 use super::runtime::{Runtime, RuntimePlan};
 use super::EvalError;
 use crate::agents::flexvln::ask::Asker;
@@ -42,6 +41,12 @@ pub fn perceive(root: &DataRoot, opts: &PerceiveOptions) -> Result<usize, EvalEr
     }
     config.check_roles(&opts.config)?;
     let prompts = PromptSet::load(&PromptSet::default_dir())?;
+    // The output and its ledger are new files (never a run's, never the experiment file).
+    let ledger_path = opts.out.with_extension("ledger.jsonl");
+    let inputs = [opts.config.as_path()];
+    super::dir::check_output_file(&opts.out, &inputs, false)?;
+    super::dir::check_output_file(&ledger_path, &inputs, false)?;
+    super::preflight::check(&config, &opts.config, &prompts)?;
     let store = GraphStore::open(&root.connectivity_dir())?;
     let scans: Vec<String> = match &opts.scans {
         Some(s) => s.clone(),
@@ -64,7 +69,6 @@ pub fn perceive(root: &DataRoot, opts: &PerceiveOptions) -> Result<usize, EvalEr
     if let Some(n) = opts.limit {
         jobs.truncate(n);
     }
-    let ledger_path = opts.out.with_extension("ledger.jsonl");
     let ledger = Arc::new(Ledger::open("perceive", Some(&ledger_path))?);
     let cache = Arc::new(ResponseCache::new(config.llm.cache.mode, config.llm.cache.dir.clone()));
     let images_root = config.perception.images.clone().unwrap_or_default();
@@ -126,6 +130,6 @@ pub fn perceive(root: &DataRoot, opts: &PerceiveOptions) -> Result<usize, EvalEr
             Err(e) => tracing::error!("perception failed: {e}"),
         }
     }
-    write_atomic(&opts.out, text.as_bytes())?;
+    super::dir::write_output_file(&opts.out, text.as_bytes(), &inputs, false)?;
     Ok(written)
 }

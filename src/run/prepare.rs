@@ -4,19 +4,17 @@
 //! session load once. The session ([`super::session`]) executes prepared runs; nothing here
 //! depends on it.
 
-use serde_json::json;
 use sha2::{Digest, Sha256};
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use super::config::{ExperimentConfig, InstructionSource};
 use super::dir::{
-    differences, git_revision, lock_dir, manifest_episodes, read_episode_records, read_manifest, stopped_by_fatal,
-    write_atomic, write_results,
+    check_records, git_revision, is_outcome, now_unix_s, read_episode_records, read_records_readonly, resolved,
+    write_results, DirError, DirKind, FailureLine, Manifest, Purpose, RecordLog, RunDir, RunPaths, RunSettings, Shard,
 };
-use super::{io, EvalError};
+use super::EvalError;
 use crate::actors::flexvln::locator::EmbedderFactory;
 use crate::agents::flexvln::followers::spec::{FollowerSpec, KEYWORD};
 use crate::agents::flexvln::followers::world::{FollowerWorld, RegionIndex};
@@ -37,15 +35,24 @@ pub struct EvalOptions {
     pub out: PathBuf,
     pub limit: Option<usize>,
     pub episodes: Option<Vec<String>>,
+    /// `--concurrency` (stored in the manifest; a resume applies it again).
     pub concurrency: Option<usize>,
+    /// `--max-usd` (stored in the manifest; a resume applies it again).
     pub max_usd: Option<f64>,
     pub progress: bool,
     /// Run only shard `index` of `count` of the selected episodes (round-robin, so every
     /// shard gets a mix of scans).
     pub shard: Option<(usize, usize)>,
     /// Continue the run in `out` (its manifest must match): finished episodes are kept,
-    /// the others (and those a fatal error stopped) run.
+    /// the others (and those an outage or a fatal stop cut short) run.
     pub resume: bool,
+    /// The prompt directory (default: [`PromptSet::default_dir`]; a resume: the run's).
+    pub prompts_dir: Option<PathBuf>,
+    /// The response cache directory (default: `llm.cache.dir` from the working directory;
+    /// a resume: the run's).
+    pub cache_dir: Option<PathBuf>,
+    /// The data root the run read (a resume: the run's, unless `--data-dir` is given).
+    pub data_dir: Option<PathBuf>,
     /// Crash test: inject panics into every model actor during the run.
     #[doc(hidden)]
     pub chaos: Option<ChaosPlan>,
@@ -60,31 +67,89 @@ pub struct ChaosPlan {
 }
 
 impl EvalOptions {
-    /// Options to resume the run in `dir`: the experiment file is the one its manifest names.
+    /// Options to resume the run in `dir`: the experiment file, the episode selection, the
+    /// settings (`--max-usd`, `--concurrency`) and the input paths its manifest stores.
     pub fn resuming(dir: &Path) -> Result<EvalOptions, EvalError> {
-        let m = read_manifest(dir)?;
-        let config = m["config_file"]
-            .as_str()
-            .map(PathBuf::from)
-            .ok_or_else(|| EvalError::Selection(format!("{}: manifest.json has no config_file", dir.display())))?;
-        // The run's own episode selection (it may have been --limit or --episodes).
-        let episodes = manifest_episodes(&m);
+        let m = Manifest::read(dir)?;
         Ok(EvalOptions {
-            config,
+            config: m.config_file.clone(),
             out: dir.to_path_buf(),
             resume: true,
-            episodes,
+            episodes: Some(m.episodes.clone()),
+            concurrency: m.settings.concurrency,
+            max_usd: m.settings.max_usd,
+            prompts_dir: m.paths.prompts_dir.clone(),
+            cache_dir: m.paths.cache_dir.clone(),
+            data_dir: m.paths.data_dir.clone(),
             ..Default::default()
         })
     }
 }
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RunEnd {
+    /// Every selected episode has an outcome.
+    Complete,
+    /// Every episode was tried, but some ended without an outcome (an outage, a missing
+    /// input): they are in `failures.jsonl` and `--resume` runs them again.
+    Incomplete { not_run: usize },
+    /// The run stopped before trying every episode.
+    Stopped(StopCause),
+}
+
+/// Why a run (or a whole session) stopped early.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StopCause {
+    /// The budget (`--max-usd`, `llm.max_usd`, a sweep's `max_usd`) was reached.
+    Budget(String),
+    /// A fatal provider error: bad key, no quota, unknown model, a shared limiter gone.
+    Fatal(String),
+    /// The circuit breaker: this many consecutive episodes failed on infrastructure.
+    Breaker { failures: u32, last: String },
+    /// SIGINT or SIGTERM (the signal's number).
+    Signal(i32),
+    /// A record could not be written.
+    Write(String),
+}
+
+impl std::fmt::Display for StopCause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StopCause::Budget(m) => write!(f, "the budget was reached ({m})"),
+            StopCause::Fatal(m) => write!(f, "a fatal error: {m}"),
+            StopCause::Breaker { failures, last } => write!(
+                f,
+                "the circuit breaker: {failures} episodes in a row failed on infrastructure (the last: {last})"
+            ),
+            StopCause::Signal(n) => write!(f, "signal {}", signal_name(*n)),
+            StopCause::Write(m) => write!(f, "a record could not be written: {m}"),
+        }
+    }
+}
+
+/// `SIGINT`, `SIGTERM`, or the number.
+pub fn signal_name(n: i32) -> String {
+    match n {
+        2 => "SIGINT".into(),
+        15 => "SIGTERM".into(),
+        n => format!("{n}"),
+    }
+}
+
 /// What a finished run reports.
 #[derive(Debug, Clone)]
 pub struct EvalSummary {
     pub out: PathBuf,
+    /// Episodes with an outcome (recorded and scored).
     pub episodes: usize,
+    /// Episodes the run selected.
+    pub selected: usize,
+    pub end: RunEnd,
     pub metrics: serde_json::Value,
     pub ledger: crate::llm::LedgerSummary,
+    /// End reasons of the recorded episodes, and of this process's episodes that ended
+    /// without an outcome (`infrastructure`, `fatal`, `budget`).
     pub end_reasons: std::collections::BTreeMap<String, usize>,
     pub wall_s: f64,
     /// Restarts of the supervised model actors and the gateway during the run.
@@ -97,8 +162,9 @@ pub struct EvalSummary {
     pub concurrency: usize,
 }
 
-/// A run ready to execute: its directory holds its manifest, the episodes still to run are
-/// chosen, what an earlier process recorded is read back (on `--resume`).
+/// A run ready to execute: its directory is claimed (or, on `--resume`, taken) and holds its
+/// manifest, the episodes still to run are chosen, what an earlier process recorded is read
+/// back.
 pub struct PreparedRun {
     pub name: String,
     pub out: PathBuf,
@@ -109,20 +175,26 @@ pub struct PreparedRun {
     pub embedder: Option<EmbedderFactory>,
     /// What the trained followers read (objects by heading, house regions), when any runs.
     pub follower_world: Option<Arc<FollowerWorld>>,
-    /// The experiment file (relative `onnx:` follower paths start from its directory).
+    /// The experiment file, absolute (relative `onnx:` follower paths start from its directory).
     pub config_path: PathBuf,
     /// The episodes to run now (finished ones left out on resume).
     pub episodes: Vec<crate::benchmark::Episode>,
+    /// How many episodes the run selected (its manifest's `episodes`).
+    pub selected: usize,
     /// Records kept from earlier processes.
     pub previous: Vec<EpisodeRecord>,
     pub ledger: Arc<Ledger>,
-    /// Overrides the config's `llm.max_usd` for this run.
+    /// The run's budget (`--max-usd`, else the config's `llm.max_usd`).
     pub max_usd: Option<f64>,
-    pub episodes_path: PathBuf,
-    pub episodes_file: std::fs::File,
+    /// Episodes in flight (`--concurrency`, else `run.concurrency`).
+    pub concurrency: usize,
+    /// The response cache directory (absolute).
+    pub cache_dir: PathBuf,
     pub started: std::time::Instant,
-    /// Held while the run executes: no second process works on this directory meanwhile.
-    _lock: std::fs::File,
+    /// The directory, held (locked) while the run executes.
+    pub(crate) dir: RunDir,
+    pub(crate) records: RecordLog,
+    pub(crate) failures: RecordLog,
     /// Position of each episode id in the split (for the progress line's SR).
     index: HashMap<String, usize>,
 }
@@ -141,9 +213,14 @@ pub struct SharedData {
 
 impl SharedData {
     pub fn new(root: &DataRoot) -> Result<SharedData, EvalError> {
+        SharedData::with_prompts(root, &PromptSet::default_dir())
+    }
+
+    /// The same, with the prompts of `prompts_dir`.
+    pub fn with_prompts(root: &DataRoot, prompts_dir: &Path) -> Result<SharedData, EvalError> {
         Ok(SharedData {
             root: root.clone(),
-            prompts: PromptSet::load(&PromptSet::default_dir())?,
+            prompts: PromptSet::load(prompts_dir)?,
             scoring: HashMap::new(),
             bboxes: None,
             embedder: None,
@@ -277,18 +354,20 @@ fn select_episodes(
     Ok((episodes, selection_sha256))
 }
 
-/// Load and check the experiment, choose the episodes, write the manifest, read back what
-/// an earlier process recorded (`opts.resume`). `parent` is the session's ledger when the run
-/// is one of several.
+/// Load and check the experiment, choose the episodes, run the setup checks, claim the run
+/// directory (or take it, on `--resume`), write the manifest, read back what an earlier
+/// process recorded. `parent` is the session's ledger when the run is one of several;
+/// `within` the sweep directory that holds the run.
 pub fn prepare(
     shared: &mut SharedData,
     opts: &EvalOptions,
     parent: Option<Arc<Ledger>>,
+    within: Option<&Path>,
 ) -> Result<PreparedRun, EvalError> {
     let started = std::time::Instant::now();
     let config = ExperimentConfig::load(&opts.config)?;
+    let config_path = resolved(&opts.config);
     config.check_roles(&opts.config)?;
-    let prompts = shared.prompts.clone();
     let kind = config.run.dataset.kind();
     let scoring = shared.scoring(kind, &config.run.split)?;
     let objects = shared.objects(&scoring)?;
@@ -301,7 +380,7 @@ pub fn prepare(
         (PerceptionSource::Precomputed, Some(f)) => {
             // Relative to the experiment file.
             let f = if f.is_relative() {
-                opts.config.parent().unwrap_or(Path::new(".")).join(f)
+                config_path.parent().unwrap_or(Path::new(".")).join(f)
             } else {
                 f.clone()
             };
@@ -310,81 +389,182 @@ pub fn prepare(
         _ => None,
     };
     check_limiters(&config.llm)?;
-    std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
-    let lock = lock_dir(&opts.out, "run")?;
-    let mut manifest = json!({
-        "config_file": opts.config.display().to_string(),
-        "config_sha256": config.sha256(),
-        "config_hash": "effective",
-        "config": config,
-        "prompts": prompts.hashes(),
-        "models": config.llm.models.iter().map(|(k, m)| (k.clone(), m.describe())).collect::<serde_json::Map<_, _>>(),
-        "git_revision": git_revision(),
-        "dataset": kind.name(),
-        "split": config.run.split,
-        "episodes": episodes.iter().map(|e| e.instr_id.clone()).collect::<Vec<_>>(),
-        "selection_sha256": selection_sha256,
-        "shard": opts.shard.map(|(i, n)| json!({"index": i, "count": n})),
-        "started_unix_s": std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0),
-        "perception_note": "annotations perception uses REVERIE's ground-truth object annotations (an oracle detector)",
-    });
-    let episodes_path = opts.out.join("episodes.jsonl");
-    let mut previous: Vec<EpisodeRecord> = Vec::new();
-    if opts.resume {
-        let old = read_manifest(&opts.out)?;
-        let differences = differences(
-            &old,
-            &manifest,
-            &["config_sha256", "prompts", "models", "dataset", "split", "episodes"],
-        );
-        if !differences.is_empty() {
-            return Err(EvalError::Selection(format!(
-                "{}: resume refused: {} differ from the run's manifest (start a new run, or restore them)",
-                opts.out.display(),
-                differences.join(", ")
-            )));
+    // Mistakes that would fail every episode, before the directory is claimed.
+    super::preflight::check(&config, &opts.config, &shared.prompts)?;
+
+    let dir = if opts.resume {
+        RunDir::open(&opts.out, DirKind::Run)?
+    } else {
+        RunDir::create(&opts.out, DirKind::Run, within)?
+    };
+    let cache_dir = opts
+        .cache_dir
+        .clone()
+        .filter(|_| config.llm.cache.dir.is_relative())
+        .unwrap_or_else(|| resolved(&config.llm.cache.dir));
+    let manifest = Manifest {
+        config_file: config_path.clone(),
+        config_sha256: config.sha256(),
+        config_hash: Some("effective".into()),
+        config: serde_json::to_value(&config).unwrap_or_default(),
+        prompts: shared.prompts.hashes(),
+        models: config
+            .llm
+            .models
+            .iter()
+            .map(|(k, m)| (k.clone(), m.describe()))
+            .collect(),
+        git_revision: git_revision(),
+        dataset: kind.name().to_string(),
+        split: config.run.split.clone(),
+        episodes: episodes.iter().map(|e| e.instr_id.clone()).collect(),
+        selection_sha256,
+        shard: opts.shard.map(|(index, count)| Shard { index, count }),
+        started_unix_s: now_unix_s(),
+        resumed_unix_s: Vec::new(),
+        perception_note: Some(
+            "annotations perception uses REVERIE's ground-truth object annotations (an oracle detector)".into(),
+        ),
+        settings: RunSettings {
+            max_usd: opts.max_usd,
+            concurrency: opts.concurrency,
+        },
+        paths: RunPaths {
+            data_dir: Some(resolved(shared.root.path())),
+            cache_dir: Some(cache_dir.clone()),
+            prompts_dir: Some(resolved(shared.prompts.dir())),
+        },
+        merged_from: None,
+        merged_shards: None,
+        missing_episodes: None,
+        other: Default::default(),
+    };
+    // From here on the directory is held: a fresh one is removed again on an error.
+    let rest = (|| {
+        let (manifest, previous) = if opts.resume {
+            resume_records(&dir, manifest, &mut episodes)?
+        } else {
+            (manifest, Vec::new())
+        };
+        dir.write_manifest(&manifest)?;
+        Ok::<_, EvalError>(previous)
+    })();
+    let previous = match rest {
+        Ok(p) => p,
+        Err(e) => {
+            dir.abandon();
+            return Err(e);
         }
-        manifest["started_unix_s"] = old["started_unix_s"].clone();
-        manifest["selection_sha256"] = old["selection_sha256"].clone();
-        manifest["shard"] = old["shard"].clone();
-        let mut resumed = old["resumed_unix_s"].as_array().cloned().unwrap_or_default();
-        resumed.push(json!(std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs())
-            .unwrap_or(0)));
-        manifest["resumed_unix_s"] = json!(resumed);
-        // Episodes a fatal error stopped were not evaluated: they run again.
-        let all = read_episode_records(&episodes_path)?;
-        let kept: Vec<EpisodeRecord> = all.iter().filter(|r| !stopped_by_fatal(r)).cloned().collect();
-        if kept.len() != all.len() {
-            let text: String = kept
-                .iter()
-                .filter_map(|r| serde_json::to_string(r).ok())
-                .map(|l| l + "\n")
-                .collect();
-            write_atomic(&episodes_path, text.as_bytes())?;
+    };
+    match finish_prepare(
+        shared, opts, parent, config, config_path, scoring, objects, precomputed, embedder, episodes, previous, dir,
+        cache_dir, started,
+    ) {
+        Ok(r) => Ok(r),
+        Err((e, dir)) => {
+            dir.abandon();
+            Err(e)
         }
-        let done: std::collections::HashSet<&str> = kept.iter().map(|r| r.instr_id.as_str()).collect();
-        episodes.retain(|e| !done.contains(e.instr_id.as_str()));
-        tracing::info!(
-            kept = kept.len(),
-            to_run = episodes.len(),
-            "resuming {}",
-            opts.out.display()
-        );
-        previous = kept;
-    } else if episodes_path.exists() {
+    }
+}
+
+/// `--resume`: the run's manifest must describe the same experiment and selection; the
+/// records are checked (every one an episode of the selection, none twice) before anything
+/// is written; records that are no outcome (an outage or a fatal stop, written by versions
+/// before `failures.jsonl`) are dropped, so their episodes run again. Returns the manifest to
+/// write (the old start, this resume's time, the settings now in force) and the records kept.
+fn resume_records(
+    dir: &RunDir,
+    mut manifest: Manifest,
+    episodes: &mut Vec<crate::benchmark::Episode>,
+) -> Result<(Manifest, Vec<EpisodeRecord>), EvalError> {
+    let old = Manifest::read(dir.path())?;
+    let differences = old.differences(&manifest, Purpose::Resume);
+    if !differences.is_empty() {
         return Err(EvalError::Selection(format!(
-            "{} already holds a run: use --resume {} to continue it, or another --out",
-            opts.out.display(),
-            opts.out.display()
+            "{}: resume refused: {} differ from the run's manifest (start a new run, or restore them)",
+            dir.path().display(),
+            differences.join(", ")
         )));
     }
-    write_atomic(
-        &opts.out.join("manifest.json"),
-        serde_json::to_vec_pretty(&manifest).unwrap_or_default().as_slice(),
-    )?;
+    let episodes_path = dir.file("episodes.jsonl");
+    // Checked before anything is written (a torn last line is left out here, cut below).
+    let parsed = read_records_readonly(&episodes_path)?;
+    check_records(&episodes_path, &parsed, &old.episodes)?;
+    let all = read_episode_records(&episodes_path)?;
+    let kept: Vec<EpisodeRecord> = all.iter().filter(|r| is_outcome(r)).cloned().collect();
+    if kept.len() != all.len() {
+        let text: String = kept
+            .iter()
+            .filter_map(|r| serde_json::to_string(r).ok())
+            .map(|l| l + "\n")
+            .collect();
+        dir.write("episodes.jsonl", text.as_bytes())?;
+    }
+    let done: std::collections::HashSet<&str> = kept.iter().map(|r| r.instr_id.as_str()).collect();
+    episodes.retain(|e| !done.contains(e.instr_id.as_str()));
+    tracing::info!(
+        kept = kept.len(),
+        to_run = episodes.len(),
+        "resuming {}",
+        dir.path().display()
+    );
+    if old.settings != manifest.settings {
+        tracing::info!(
+            "settings of {} changed by this resume: max_usd {:?} -> {:?}, concurrency {:?} -> {:?}",
+            dir.path().display(),
+            old.settings.max_usd,
+            manifest.settings.max_usd,
+            old.settings.concurrency,
+            manifest.settings.concurrency
+        );
+    }
+    if old.paths.data_dir.is_some() && old.paths.data_dir != manifest.paths.data_dir {
+        tracing::warn!(
+            "{}: the data root is {} now (the run started with {})",
+            dir.path().display(),
+            manifest.paths.data_dir.as_deref().unwrap_or(Path::new("?")).display(),
+            old.paths.data_dir.as_deref().unwrap_or(Path::new("?")).display()
+        );
+    }
+    manifest.started_unix_s = old.started_unix_s;
+    manifest.selection_sha256 = old.selection_sha256.clone();
+    manifest.shard = old.shard;
+    manifest.resumed_unix_s = old.resumed_unix_s.clone();
+    manifest.resumed_unix_s.push(now_unix_s());
+    // What a newer version wrote is kept.
+    for (k, v) in old.other {
+        manifest.other.entry(k).or_insert(v);
+    }
+    Ok((manifest, kept))
+}
 
+/// The rest of [`prepare`], once the manifest is written: followers' world, ledger, logs.
+#[allow(clippy::too_many_arguments)]
+fn finish_prepare(
+    shared: &mut SharedData,
+    opts: &EvalOptions,
+    parent: Option<Arc<Ledger>>,
+    config: ExperimentConfig,
+    config_path: PathBuf,
+    scoring: Arc<ScoringContext>,
+    objects: Arc<ObjectIndex>,
+    precomputed: Option<Arc<PrecomputedObservations>>,
+    embedder: Option<EmbedderFactory>,
+    episodes: Vec<crate::benchmark::Episode>,
+    previous: Vec<EpisodeRecord>,
+    dir: RunDir,
+    cache_dir: PathBuf,
+    started: std::time::Instant,
+) -> Result<PreparedRun, (EvalError, RunDir)> {
+    macro_rules! tri {
+        ($e:expr) => {
+            match $e {
+                Ok(v) => v,
+                Err(e) => return Err((EvalError::from(e), dir)),
+            }
+        };
+    }
     // What the trained followers read: objects by heading and house regions, per viewpoint.
     let trained = config.follower.models.iter().any(|m| match m {
         FollowerSpec::Http(_) => false,
@@ -392,15 +572,14 @@ pub fn prepare(
         FollowerSpec::Onnx(_) => true,
     });
     let follower_world = if trained {
-        Some(shared.follower_world(&scoring, &objects)?)
+        Some(tri!(shared.follower_world(&scoring, &objects)))
     } else {
         None
     };
-
-    let ledger_path = opts.out.join("ledger.jsonl");
+    let ledger_path = dir.file("ledger.jsonl");
     let earlier_calls = if opts.resume && ledger_path.exists() {
-        Ledger::repair(&ledger_path)?;
-        Ledger::read(&ledger_path)?
+        tri!(Ledger::repair(&ledger_path));
+        tri!(Ledger::read(&ledger_path))
     } else {
         Vec::new()
     };
@@ -410,41 +589,42 @@ pub fn prepare(
         .and_then(|n| n.to_str())
         .unwrap_or("run")
         .to_string();
-    let mut ledger = Ledger::open(name.clone(), Some(&ledger_path))?;
+    let mut ledger = tri!(Ledger::open(name.clone(), Some(&ledger_path)));
     if let Some(p) = parent {
         ledger = ledger.with_parent(p);
     }
     let ledger = Arc::new(ledger);
     ledger.absorb(&earlier_calls);
-    let episodes_file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&episodes_path)
-        .map_err(|e| io(&episodes_path, e))?;
+    let records = tri!(RecordLog::open(&dir.file("episodes.jsonl")));
+    let failures = tri!(RecordLog::open(&dir.file("failures.jsonl")));
     let index = scoring
         .episodes
         .iter()
         .enumerate()
         .map(|(i, e)| (e.instr_id.clone(), i))
         .collect();
+    let selected = episodes.len() + previous.len();
     Ok(PreparedRun {
         name,
         out: opts.out.clone(),
-        max_usd: None,
+        max_usd: opts.max_usd.or(config.llm.max_usd),
+        concurrency: opts.concurrency.unwrap_or(config.run.concurrency).max(1),
         config,
         scoring,
         objects,
         precomputed,
         embedder,
         follower_world,
-        config_path: opts.config.clone(),
+        config_path,
         episodes,
+        selected,
         previous,
         ledger,
-        episodes_path,
-        episodes_file,
+        cache_dir,
         started,
-        _lock: lock,
+        dir,
+        records,
+        failures,
         index,
     })
 }
@@ -470,26 +650,44 @@ impl PreparedRun {
             .map(|sr| sr > 0.5)
     }
 
-    /// Append a finished episode's record (with its calls, tokens and cost from the ledger)
-    /// to `episodes.jsonl`, fsynced.
-    pub(crate) fn append(&mut self, rec: &mut EpisodeRecord) {
+    /// Record an episode that ended: an outcome is appended to `episodes.jsonl`, anything
+    /// else (an outage, a fatal stop) to `failures.jsonl`; both fsynced. Its calls, tokens
+    /// and cost come from the ledger. A failed write is an error (the run must stop).
+    pub(crate) fn append(&mut self, rec: &mut EpisodeRecord) -> Result<(), DirError> {
         if let Some(t) = self.ledger.episode_totals(&rec.instr_id) {
             rec.llm_calls = t.calls;
             rec.tokens = t.total_tokens();
             rec.cost_usd = t.cost_usd;
         }
-        if let Ok(line) = serde_json::to_string(&rec) {
-            if writeln!(self.episodes_file, "{line}")
-                .and_then(|_| self.episodes_file.sync_data())
-                .is_err()
-            {
-                tracing::error!(path = %self.episodes_path.display(), "cannot append to episodes.jsonl");
-            }
+        if rec.end_reason.is_outcome() {
+            self.records.append(rec)
+        } else {
+            self.failures.append(&FailureLine {
+                instr_id: rec.instr_id.clone(),
+                end_reason: rec.end_reason,
+                error: rec.error.clone(),
+                unix_s: now_unix_s(),
+                elapsed_s: rec.elapsed_s,
+            })
         }
     }
 
-    /// Write the submission and metrics over every record (earlier and new).
-    pub fn finish(self, records: Vec<EpisodeRecord>, model_restarts: u32) -> Result<EvalSummary, EvalError> {
+    /// The run never started (the session could not start its agent): a fresh directory is
+    /// removed again.
+    pub(crate) fn abandon(self) {
+        self.dir.abandon();
+    }
+
+    /// Write the submission and metrics over every outcome (earlier and new). `failed`:
+    /// this process's episodes that ended without an outcome; `stopped`: why the run ended
+    /// early, if it did.
+    pub fn finish(
+        self,
+        records: Vec<EpisodeRecord>,
+        failed: Vec<EpisodeRecord>,
+        stopped: Option<StopCause>,
+        model_restarts: u32,
+    ) -> Result<EvalSummary, EvalError> {
         if model_restarts > 0 {
             tracing::warn!(run = %self.name, model_restarts, "model actors were restarted during the run");
         }
@@ -499,14 +697,22 @@ impl PreparedRun {
         let mut sorted = self.previous;
         sorted.extend(records);
         let oracle = self.config.perception.source != PerceptionSource::Precomputed;
-        let metrics = write_results(&self.scoring, &mut sorted, oracle, &self.out)?;
+        let metrics = write_results(&self.scoring, &mut sorted, self.selected, oracle, &self.out)?;
         let mut end_reasons = std::collections::BTreeMap::new();
-        for r in &sorted {
+        for r in sorted.iter().chain(&failed) {
             *end_reasons.entry(r.end_reason.as_str().to_string()).or_insert(0) += 1;
         }
+        let not_run = self.selected.saturating_sub(sorted.len());
+        let end = match (stopped, not_run) {
+            (Some(cause), n) if n > 0 => RunEnd::Stopped(cause),
+            (_, 0) => RunEnd::Complete,
+            (_, n) => RunEnd::Incomplete { not_run: n },
+        };
         Ok(EvalSummary {
             out: self.out,
             episodes: sorted.len(),
+            selected: self.selected,
+            end,
             metrics,
             ledger: self.ledger.summary(),
             end_reasons,

@@ -23,20 +23,32 @@
 //! rate limit stays busy, and an interrupted sweep leaves at most a few runs partial. A run
 //! is finished (submission, metrics) as soon as its last episode is recorded.
 //!
-//! A fatal error stops what it concerns: a run's own budget stops that run; a halted gateway
-//! (bad key, no quota, unknown model, a shared limiter gone) or the session's budget stops
-//! every run. Calls in flight finish and are recorded; `--resume` runs the rest.
+//! Only outcomes of the agent are recorded (`episodes.jsonl`) and scored; an episode that
+//! ended on an outage or a missing input, or that a fatal stop cut short, goes to
+//! `failures.jsonl` and runs again on `--resume`. What stops early, and what it concerns:
+//!
+//! - a run's own budget stops that run; the session's budget, a halted gateway (bad key, no
+//!   quota, unknown model, a shared limiter gone) stops every run;
+//! - the circuit breaker: `run.breaker_consecutive_failures` episodes in a row (across the
+//!   session) that failed on infrastructure stop every run, naming the last cause;
+//! - SIGINT / SIGTERM: no new episode starts, the episodes in flight get `run.stop_grace_s`
+//!   to finish and be recorded, the ledger is flushed and the way to resume printed; a
+//!   second signal exits at once;
+//! - a record that cannot be written stops every run.
+//!
+//! No new episode starts after a stop; the runs' results are written over what they have.
 
 use futures::StreamExt;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
-use super::prepare::{ChaosPlan, EvalSummary, PreparedRun, SharedData};
+use super::prepare::{ChaosPlan, EvalSummary, PreparedRun, SharedData, StopCause};
 use super::runtime::{Gateways, Runtime, RuntimePlan};
 use super::EvalError;
 use crate::actors::episode::EpisodeActor;
-use crate::actors::gateway::{LlmGatewayActor, Status};
+use crate::actors::gateway::LlmGatewayActor;
 use crate::agents::{Agent, EndReason, EpisodeRecord};
 use crate::benchmark::Episode;
 use crate::llm::cache::ResponseCache;
@@ -57,17 +69,62 @@ pub struct SessionPlan {
     pub concurrency: usize,
     pub progress: bool,
     pub chaos: Option<ChaosPlan>,
+    /// The circuit breaker: stop the session after this many consecutive episodes that
+    /// failed on infrastructure (0: never).
+    pub breaker: u32,
+    /// After SIGINT or SIGTERM, how long episodes in flight may still finish.
+    pub grace: Duration,
+    /// What to print after a stop so that the user can continue (`flexvln eval --resume …`).
+    pub resume_hint: String,
+}
+
+/// Defaults of the experiment's `[run]` keys the session reads.
+impl SessionPlan {
+    /// The breaker and the grace period of a session of `runs` (the smallest of theirs).
+    pub fn stop_settings(runs: &[&super::config::RunConfig]) -> (u32, Duration) {
+        let breaker = runs.iter().map(|r| r.breaker_consecutive_failures).min().unwrap_or(5);
+        let grace = runs.iter().map(|r| r.stop_grace_s).fold(f64::INFINITY, f64::min);
+        let grace = if grace.is_finite() { grace } else { 30.0 };
+        (breaker, Duration::from_secs_f64(grace.max(0.0)))
+    }
 }
 
 /// One run's part of the session while it executes.
 struct Live {
     run: Option<PreparedRun>,
     agent: Arc<dyn Agent>,
-    front: actix::Addr<LlmGatewayActor>,
-    halted: Arc<AtomicBool>,
+    /// Why this run stopped early (its own budget); the session's stop covers the rest.
+    stopped: Arc<Mutex<Option<StopCause>>>,
     remaining: usize,
     records: Vec<EpisodeRecord>,
+    failed: Vec<EpisodeRecord>,
     outcome: Option<Result<EvalSummary, EvalError>>,
+}
+
+/// Why the whole session stops (first cause wins), shared with the episodes' starts.
+#[derive(Clone, Default)]
+struct SessionStop {
+    flag: Arc<AtomicBool>,
+    cause: Arc<Mutex<Option<StopCause>>>,
+}
+
+impl SessionStop {
+    /// Stop the session for `cause`; false when it was stopped already.
+    fn stop(&self, cause: StopCause) -> bool {
+        let mut c = self.cause.lock().unwrap_or_else(|p| p.into_inner());
+        if c.is_some() {
+            return false;
+        }
+        *c = Some(cause);
+        self.flag.store(true, Ordering::SeqCst);
+        true
+    }
+    fn stopped(&self) -> bool {
+        self.flag.load(Ordering::SeqCst)
+    }
+    fn cause(&self) -> Option<StopCause> {
+        self.cause.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
 }
 
 pub struct Session;
@@ -77,7 +134,8 @@ type Outcomes = Vec<Result<EvalSummary, EvalError>>;
 impl Session {
     /// Run every episode of `runs`; returns each run's summary (or the error that kept it
     /// from being written), in order. Blocks; runs its own actix system. An `Err` means no
-    /// run could start (the gateway could not be built).
+    /// run could start (the gateway or an agent could not be started): the runs' fresh
+    /// directories are removed again.
     pub fn run(shared: &SharedData, runs: Vec<PreparedRun>, plan: SessionPlan) -> Result<Outcomes, EvalError> {
         let total: usize = runs.iter().map(|r| r.episodes.len()).sum();
         let bar = if plan.progress {
@@ -101,18 +159,26 @@ impl Session {
             Some(r) => r.out.clone(),
             None => std::path::PathBuf::from("."),
         };
-        let runtime = Runtime::start(RuntimePlan {
+        let runtime = match Runtime::start(RuntimePlan {
             llm: plan.llm.clone(),
             cache: plan.cache.clone(),
             spend: plan.spend.clone(),
             max_usd: plan.max_usd,
             limit_share: plan.limit_share,
             log_dir,
-        })?;
+        }) {
+            Ok(r) => r,
+            Err(e) => {
+                runs.into_iter().for_each(PreparedRun::abandon);
+                return Err(e.into());
+            }
+        };
         let (p, b) = (&plan, &bar);
         let out = runtime.block_on(|gateways| async move {
             let mut live = start_runs(&gateways, shared, runs, p).await?;
-            drive(&gateways, &mut live, p, b, many).await;
+            let stop = SessionStop::default();
+            watch_signals(stop.clone(), p.grace, p.resume_hint.clone());
+            drive(&gateways, &mut live, p, b, many, &stop).await;
             Ok(live
                 .into_iter()
                 .map(|l| {
@@ -137,16 +203,26 @@ impl Session {
     }
 }
 
-/// Start every run's agent around its own gateway front.
+/// Start every run's agent around its own gateway front. When one cannot start, no run
+/// has started an episode: every run's fresh directory is removed again.
 async fn start_runs(
     gateways: &Gateways,
     shared: &SharedData,
     runs: Vec<PreparedRun>,
     plan: &SessionPlan,
 ) -> Result<Vec<Live>, EvalError> {
+    let mut started: Vec<(Arc<dyn Agent>, actix::Addr<LlmGatewayActor>)> = Vec::with_capacity(runs.len());
+    for run in &runs {
+        match gateways.agent(run, &shared.prompts).await {
+            Ok(a) => started.push(a),
+            Err(e) => {
+                runs.into_iter().for_each(PreparedRun::abandon);
+                return Err(e);
+            }
+        }
+    }
     let mut live: Vec<Live> = Vec::with_capacity(runs.len());
-    for run in runs {
-        let (agent, front) = gateways.agent(&run, &shared.prompts).await?;
+    for (run, (agent, _front)) in runs.into_iter().zip(started) {
         if let Some(p) = plan.chaos {
             spawn_chaos(agent.clone(), p);
         }
@@ -154,10 +230,10 @@ async fn start_runs(
         live.push(Live {
             run: Some(run),
             agent,
-            front,
-            halted: Arc::new(AtomicBool::new(false)),
+            stopped: Arc::new(Mutex::new(None)),
             remaining,
             records: Vec::new(),
+            failed: Vec::new(),
             outcome: None,
         });
     }
@@ -174,10 +250,50 @@ fn spawn_chaos(agent: Arc<dyn Agent>, plan: ChaosPlan) {
     });
 }
 
+/// SIGINT / SIGTERM: the first stops the session (no new episode starts; those in flight
+/// get the grace period); a second exits at once.
+fn watch_signals(stop: SessionStop, grace: Duration, resume_hint: String) {
+    use tokio::signal::unix::{signal, SignalKind};
+    let (Ok(mut term), Ok(mut int)) = (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) else {
+        tracing::warn!("cannot watch SIGINT/SIGTERM: a signal stops the run at once");
+        return;
+    };
+    actix::spawn(async move {
+        let mut seen = 0;
+        loop {
+            let n = tokio::select! {
+                _ = term.recv() => libc::SIGTERM,
+                _ = int.recv() => libc::SIGINT,
+            };
+            seen += 1;
+            if seen == 1 && stop.stop(StopCause::Signal(n)) {
+                eprintln!(
+                    "\n{}: stopping: no new episode starts; the episodes in flight get {:.0} s to finish (a second signal exits at once)",
+                    super::prepare::signal_name(n),
+                    grace.as_secs_f64()
+                );
+            } else {
+                eprintln!(
+                    "\n{}: exiting now; the records written so far are kept: {resume_hint}",
+                    super::prepare::signal_name(n)
+                );
+                std::process::exit(128 + n);
+            }
+        }
+    });
+}
+
 /// Run the episodes, run after run, `concurrency` at a time; finish each run when its last
-/// episode is recorded.
-async fn drive(gateways: &Gateways, live: &mut [Live], plan: &SessionPlan, bar: &indicatif::ProgressBar, many: bool) {
-    let all_halted = Arc::new(AtomicBool::new(false));
+/// episode is recorded (or, after a stop, when the episodes in flight are done or the grace
+/// period is over).
+async fn drive(
+    gateways: &Gateways,
+    live: &mut [Live],
+    plan: &SessionPlan,
+    bar: &indicatif::ProgressBar,
+    many: bool,
+    stop: &SessionStop,
+) {
     let items: Vec<(usize, Episode)> = live
         .iter()
         .enumerate()
@@ -190,16 +306,17 @@ async fn drive(gateways: &Gateways, live: &mut [Live], plan: &SessionPlan, bar: 
                 .map(move |e| (i, e))
         })
         .collect();
-    let starts: Vec<(Arc<dyn Agent>, Arc<AtomicBool>)> =
-        live.iter().map(|l| (l.agent.clone(), l.halted.clone())).collect();
+    let starts: Vec<(Arc<dyn Agent>, Arc<Mutex<Option<StopCause>>>)> =
+        live.iter().map(|l| (l.agent.clone(), l.stopped.clone())).collect();
     let mut stream = futures::stream::iter(items)
         .map(|(i, ep)| {
-            let (agent, halted) = starts[i].clone();
-            let all_halted = all_halted.clone();
+            let (agent, run_stopped) = starts[i].clone();
+            let stop = stop.clone();
             async move {
-                // After a fatal error no new episode of the run starts; those in
-                // flight finish and are recorded.
-                if all_halted.load(Ordering::SeqCst) || halted.load(Ordering::SeqCst) {
+                // After a stop no new episode starts; those in flight finish (or the grace
+                // period ends them) and are recorded.
+                let run_stopped = run_stopped.lock().map(|c| c.is_some()).unwrap_or(true);
+                if stop.stopped() || run_stopped {
                     return (i, None);
                 }
                 let fallback = ep.instr_id.clone();
@@ -214,91 +331,161 @@ async fn drive(gateways: &Gateways, live: &mut [Live], plan: &SessionPlan, bar: 
         .buffer_unordered(plan.concurrency.max(1));
     // Runs with nothing left to do are finished at once.
     for l in live.iter_mut().filter(|l| l.remaining == 0) {
-        finish(l, false).await;
+        finish(l, stop, false).await;
     }
-    let mut score = (0usize, 0usize);
-    while let Some((i, r)) = stream.next().await {
+    let mut progress = Progress::default();
+    let mut deadline: Option<tokio::time::Instant> = None;
+    loop {
+        if deadline.is_none() && matches!(stop.cause(), Some(StopCause::Signal(_))) {
+            deadline = Some(tokio::time::Instant::now() + plan.grace);
+        }
+        let next = match deadline {
+            Some(d) => tokio::select! {
+                n = stream.next() => n,
+                _ = tokio::time::sleep_until(d) => {
+                    tracing::warn!("the grace period is over: the episodes still in flight are not recorded");
+                    break;
+                }
+            },
+            // Wake up now and then to see a signal's stop.
+            None => tokio::select! {
+                n = stream.next() => n,
+                _ = tokio::time::sleep(Duration::from_millis(200)) => continue,
+            },
+        };
+        let Some((i, r)) = next else { break };
         let l = &mut live[i];
         l.remaining -= 1;
         match r {
-            Some(Err(id)) => tracing::error!(episode = %id, "episode actor ended without a record"),
-            Some(Ok(rec)) => record(l, rec, plan, &all_halted, &mut score, bar, gateways, many).await,
+            Some(Err(id)) => tracing::error!(episode = %id.escape_debug(), "episode actor ended without a record"),
+            Some(Ok(rec)) => record(l, rec, plan, stop, &mut progress, bar, gateways, many).await,
             None => {}
         }
         bar.inc(1);
         if l.remaining == 0 {
-            finish(l, many).await;
+            finish(l, stop, many).await;
         }
+    }
+    drop(stream);
+    // A stop ended the session before every run's last episode: write what they have.
+    for l in live.iter_mut().filter(|l| l.outcome.is_none()) {
+        finish(l, stop, many).await;
     }
 }
 
-/// A finished episode: halt what a fatal error concerns, append the record, show progress.
+/// Counts for the progress line and the circuit breaker.
+#[derive(Default)]
+struct Progress {
+    successes: usize,
+    scored: usize,
+    /// Episodes in a row, across the session, that failed on infrastructure.
+    consecutive_failures: u32,
+}
+
+/// An episode ended: record it (outcome or failure), stop what a fatal error, the budget, the
+/// breaker or a failed write concerns, show progress.
 #[allow(clippy::too_many_arguments)]
 async fn record(
     l: &mut Live,
     mut rec: EpisodeRecord,
     plan: &SessionPlan,
-    all_halted: &AtomicBool,
-    (successes, scored): &mut (usize, usize),
+    stop: &SessionStop,
+    progress: &mut Progress,
     bar: &indicatif::ProgressBar,
     gateways: &Gateways,
     many: bool,
 ) {
-    if rec.end_reason == EndReason::Fatal && !l.halted.swap(true, Ordering::SeqCst) {
-        let why = rec.error.as_deref().unwrap_or("fatal error");
-        // A halted gateway or the session's budget concern every run.
-        let gateway_halted = l.front.send(Status).await.map(|s| s.halted.is_some()).unwrap_or(false);
-        let over_budget = plan.max_usd.is_some_and(|m| plan.spend.total_cost() >= m);
-        if gateway_halted || over_budget {
-            if !all_halted.swap(true, Ordering::SeqCst) {
-                tracing::error!("stopping {}: {why}", if many { "every run" } else { "the run" });
+    let name = l.run.as_ref().map(|r| r.name.clone()).unwrap_or_default();
+    let why = || rec.error.clone().unwrap_or_else(|| rec.end_reason.to_string()).escape_debug().to_string();
+    match rec.end_reason {
+        EndReason::Infrastructure => {
+            progress.consecutive_failures += 1;
+            tracing::warn!(episode = %rec.instr_id.escape_debug(), "not recorded (an outage, run again by --resume): {}", why());
+            if plan.breaker > 0 && progress.consecutive_failures >= plan.breaker {
+                let cause = StopCause::Breaker {
+                    failures: progress.consecutive_failures,
+                    last: why(),
+                };
+                if stop.stop(cause.clone()) {
+                    tracing::error!("stopping {}: {cause}", if many { "every run" } else { "the run" });
+                }
             }
-        } else {
-            tracing::error!(
-                "stopping run {}: {why}",
-                l.run.as_ref().map(|r| r.name.as_str()).unwrap_or("?")
-            );
         }
+        EndReason::Fatal | EndReason::Budget => {
+            let budget = rec.end_reason == EndReason::Budget;
+            let cause = if budget {
+                StopCause::Budget(why())
+            } else {
+                StopCause::Fatal(why())
+            };
+            // The session's budget or a halted gateway concern every run; a run's own budget
+            // only that run.
+            let session_budget = plan.max_usd.is_some_and(|m| plan.spend.total_cost() >= m);
+            if budget && !session_budget {
+                let mut s = l.stopped.lock().unwrap_or_else(|p| p.into_inner());
+                if s.is_none() {
+                    tracing::error!("stopping run {}: {cause}", name.escape_debug());
+                    *s = Some(cause);
+                }
+            } else if stop.stop(cause.clone()) {
+                tracing::error!("stopping {}: {cause}", if many { "every run" } else { "the run" });
+            }
+        }
+        _ => progress.consecutive_failures = 0,
     }
     if let Some(run) = l.run.as_mut() {
-        run.append(&mut rec);
-        if let Some(ok) = run.success(&rec) {
-            *scored += 1;
-            *successes += usize::from(ok);
+        if let Err(e) = run.append(&mut rec) {
+            let cause = StopCause::Write(e.to_string());
+            if stop.stop(cause.clone()) {
+                tracing::error!("stopping: {cause}");
+            }
+        } else if rec.end_reason.is_outcome() {
+            if let Some(ok) = run.success(&rec) {
+                progress.scored += 1;
+                progress.successes += usize::from(ok);
+            }
         }
     }
     let t = plan.spend.summary().total;
-    let sr = if *scored > 0 {
-        100.0 * *successes as f64 / *scored as f64
+    let sr = if progress.scored > 0 {
+        100.0 * progress.successes as f64 / progress.scored as f64
     } else {
         0.0
     };
-    let name = if many {
-        format!("{} | ", l.run.as_ref().map(|r| r.name.as_str()).unwrap_or(""))
+    let shown = if many {
+        format!("{} | ", name.escape_debug())
     } else {
         String::new()
     };
     bar.set_message(format!(
-        "{name}SR {sr:.1}% | {} calls, {} tokens, ${:.4}, {} in flight",
+        "{shown}SR {sr:.1}% | {} calls, {} tokens, ${:.4}, {} in flight",
         t.calls,
         t.total_tokens(),
         t.cost_usd,
         gateways.in_flight()
     ));
-    l.records.push(rec);
+    if rec.end_reason.is_outcome() {
+        l.records.push(rec);
+    } else {
+        l.failed.push(rec);
+    }
 }
 
-/// Write a run's results (submission, metrics) once its last episode is recorded.
-async fn finish(l: &mut Live, many: bool) {
+/// Write a run's results (submission, metrics) once its last episode is recorded, or once a
+/// stop ended the session.
+async fn finish(l: &mut Live, stop: &SessionStop, many: bool) {
     let n = l.agent.restarts().await;
     let records = std::mem::take(&mut l.records);
+    let failed = std::mem::take(&mut l.failed);
+    let own = l.stopped.lock().ok().and_then(|c| c.clone());
+    let cause = stop.cause().or(own);
     l.outcome = l.run.take().map(|r| {
         let name = r.name.clone();
-        let done = r.finish(records, n);
+        let done = r.finish(records, failed, cause, n);
         if many {
             match &done {
-                Ok(s) => tracing::info!(run = %name, episodes = s.episodes, "run finished"),
-                Err(e) => tracing::error!(run = %name, "cannot write the run's results: {e}"),
+                Ok(s) => tracing::info!(run = %name.escape_debug(), episodes = s.episodes, "run finished"),
+                Err(e) => tracing::error!(run = %name.escape_debug(), "cannot write the run's results: {e}"),
             }
         }
         done

@@ -69,8 +69,12 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use super::config::{ExperimentConfig, Resolved};
-use super::dir::{git_revision, lock_dir, parse_episode_records, read_manifest, stopped_by_fatal, write_atomic};
-use super::prepare::{check_limiters, prepare, EvalOptions, SharedData};
+use super::dir::manifest::config_differences as value_differences;
+use super::dir::{
+    git_revision, is_outcome, now_unix_s, read_records_readonly, resolved, DirError, DirKind, Manifest, RunDir,
+    RunPaths, RunSettings,
+};
+use super::prepare::{check_limiters, prepare, EvalOptions, PreparedRun, RunEnd, SharedData, StopCause};
 use super::session::{union_models, Session, SessionPlan};
 use super::EvalError;
 use crate::agents::flexvln::followers::spec::FollowerSpec;
@@ -84,6 +88,12 @@ pub enum SweepError {
     Invalid(String),
     #[error(transparent)]
     Eval(#[from] EvalError),
+}
+
+impl From<DirError> for SweepError {
+    fn from(e: DirError) -> SweepError {
+        SweepError::Eval(EvalError::Dir(e))
+    }
 }
 
 fn invalid(file: &Path, msg: impl std::fmt::Display) -> SweepError {
@@ -222,6 +232,12 @@ fn sanitize(s: &str) -> String {
         .collect()
 }
 
+/// Whether `name` can be a directory inside the sweep's: not empty, not `.` or `..`, only
+/// letters, digits, `.`, `_` and `-` (so no `/`, `\\` or NUL).
+fn is_dir_name(name: &str) -> bool {
+    !name.is_empty() && name != "." && name != ".." && sanitize(name) == name
+}
+
 /// The axes of a grid: dotted key → its values (an axis must be a non-empty array).
 fn axes(file: &Path, i: usize, t: &toml::Table) -> Result<Vec<(String, Vec<toml::Value>)>, SweepError> {
     let mut out = Vec::new();
@@ -285,10 +301,13 @@ impl Sweep {
             .name
             .clone()
             .unwrap_or_else(|| file.file_stem().and_then(|s| s.to_str()).unwrap_or("sweep").to_string());
-        if name.is_empty() || sanitize(&name) != name {
+        if !is_dir_name(&name) {
             return Err(invalid(
                 file,
-                format!("sweep.name `{name}`: expected letters, digits, `.`, `_` or `-`"),
+                format!(
+                    "sweep.name `{}`: expected letters, digits, `.`, `_` or `-` (not `.` or `..`)",
+                    name.escape_debug()
+                ),
             ));
         }
         if parsed.sweep.concurrency == Some(0) {
@@ -387,10 +406,13 @@ impl Sweep {
         let mut names = BTreeSet::new();
         let mut runs = Vec::with_capacity(planned.len());
         for (name, source, overrides, whence) in planned {
-            if name.is_empty() || sanitize(&name) != name {
+            if !is_dir_name(&name) {
                 return Err(invalid(
                     file,
-                    format!("{whence}: run name `{name}`: expected letters, digits, `.`, `_` or `-`"),
+                    format!(
+                        "{whence}: run name `{}`: expected letters, digits, `.`, `_` or `-` (not empty, `.` or `..`: each run is a directory of the sweep)",
+                        name.escape_debug()
+                    ),
                 ));
             }
             if !names.insert(name.clone()) {
@@ -557,35 +579,83 @@ pub struct SweepOptions {
     pub limit: Option<usize>,
     pub shard: Option<(usize, usize)>,
     pub progress: bool,
+    /// The prompt directory (a resume: the sweep's).
+    pub prompts_dir: Option<PathBuf>,
+    /// The data root the sweep read (a resume: the sweep's, unless `--data-dir` is given).
+    pub data_dir: Option<PathBuf>,
 }
 
 impl SweepOptions {
-    /// Options to resume the sweep in `dir`.
+    /// Options to resume the sweep in `dir`: its file, selection and settings from its
+    /// `sweep.json` (flags given to the resume replace the settings).
     pub fn resuming(dir: &Path) -> Result<SweepOptions, SweepError> {
-        let m = read_sweep_manifest(dir)?;
-        let file = m["sweep_file"]
-            .as_str()
-            .map(PathBuf::from)
-            .ok_or_else(|| invalid(&dir.join("sweep.json"), "no sweep_file"))?;
-        let limit = m["selection"]["limit"].as_u64().map(|n| n as usize);
-        let shard = m["selection"]["shard"]
-            .as_object()
-            .and_then(|s| Some((s.get("index")?.as_u64()? as usize, s.get("count")?.as_u64()? as usize)));
+        let m = SweepManifest::read(dir)?;
         Ok(SweepOptions {
-            file,
+            file: m.sweep_file.clone(),
             out: dir.to_path_buf(),
             resume: true,
-            limit,
-            shard,
+            limit: m.selection.limit,
+            shard: m.selection.shard.map(|s| (s.index, s.count)),
+            concurrency: m.settings.concurrency,
+            max_usd: m.settings.max_usd,
+            prompts_dir: m.paths.prompts_dir.clone(),
+            data_dir: m.paths.data_dir.clone(),
             ..Default::default()
         })
     }
 }
 
-fn read_sweep_manifest(dir: &Path) -> Result<Value, SweepError> {
-    let p = dir.join("sweep.json");
-    let bytes = std::fs::read(&p).map_err(|e| invalid(&p, format!("{e} (is this a sweep directory?)")))?;
-    serde_json::from_slice(&bytes).map_err(|e| invalid(&p, e))
+/// The selection every run of a sweep makes.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SweepSelection {
+    #[serde(default)]
+    pub limit: Option<usize>,
+    #[serde(default)]
+    pub shard: Option<super::dir::Shard>,
+}
+
+/// One run as `sweep.json` lists it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepRunEntry {
+    pub name: String,
+    pub source: PathBuf,
+    #[serde(default)]
+    pub set: serde_json::Map<String, Value>,
+}
+
+/// A sweep directory's `sweep.json`, typed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepManifest {
+    pub name: String,
+    /// The sweep file, absolute.
+    pub sweep_file: PathBuf,
+    pub sweep_sha256: String,
+    pub selection: SweepSelection,
+    pub runs: Vec<SweepRunEntry>,
+    #[serde(default)]
+    pub git_revision: Option<String>,
+    #[serde(default)]
+    pub started_unix_s: u64,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub resumed_unix_s: Vec<u64>,
+    /// `--max-usd` and `--concurrency`, applied again by `--resume`.
+    #[serde(default)]
+    pub settings: RunSettings,
+    /// The data root and prompts the sweep read (absolute).
+    #[serde(default)]
+    pub paths: RunPaths,
+    #[serde(flatten)]
+    pub other: serde_json::Map<String, Value>,
+}
+
+impl SweepManifest {
+    pub const FILE: &'static str = "sweep.json";
+
+    pub fn read(dir: &Path) -> Result<SweepManifest, SweepError> {
+        let p = dir.join(Self::FILE);
+        let bytes = std::fs::read(&p).map_err(|e| invalid(&p, format!("{e} (is this a sweep directory?)")))?;
+        serde_json::from_slice(&bytes).map_err(|e| invalid(&p, e))
+    }
 }
 
 /// Where a run of the sweep stands.
@@ -596,30 +666,23 @@ pub enum RunState {
     New,
     /// Started, not every episode recorded.
     Partial,
-    /// Every episode recorded (none stopped by a fatal error).
+    /// Every episode recorded with an outcome.
     Done,
 }
 
-/// Every selected episode has a record that a fatal error did not cut short.
+/// Where the run in `dir` stands: recorded outcomes of the selected episodes, and how many
+/// it selected. Reads only (a dry run writes nothing): a torn last line is left out here and
+/// cut by the run's resume; a bad line elsewhere is an error naming it.
 fn state_of(dir: &Path) -> Result<(RunState, usize, usize), SweepError> {
-    if !dir.join("manifest.json").is_file() {
+    if !dir.join(Manifest::FILE).is_file() {
         return Ok((RunState::New, 0, 0));
     }
-    let m = read_manifest(dir)?;
-    let selected: BTreeSet<String> = m["episodes"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .filter_map(|v| v.as_str().map(str::to_string))
-        .collect();
-    // Read only (a dry run writes nothing): a torn last line is left out here and cut by
-    // the run's resume; a bad line elsewhere is an error naming it.
-    let path = dir.join("episodes.jsonl");
-    let text = std::fs::read_to_string(&path).unwrap_or_default();
-    let done: BTreeSet<String> = parse_episode_records(&path, &text)?
+    let m = Manifest::read(dir)?;
+    let selected: BTreeSet<String> = m.episodes.iter().cloned().collect();
+    let done: BTreeSet<String> = read_records_readonly(&dir.join("episodes.jsonl"))?
         .records
         .into_iter()
-        .filter(|r| !stopped_by_fatal(r))
+        .filter(is_outcome)
         .map(|r| r.instr_id)
         .collect();
     let n = selected.intersection(&done).count();
@@ -632,41 +695,36 @@ fn state_of(dir: &Path) -> Result<(RunState, usize, usize), SweepError> {
 }
 
 /// The differences between what a run directory's `config.toml` holds and what the sweep
-/// file now gives.
+/// file now gives (the one comparison of effective experiments, [`Manifest::differences`]'s).
 fn config_differences(stored: &Path, now: &ExperimentConfig) -> Vec<String> {
     let Ok(old) = ExperimentConfig::load(stored) else {
         return vec![format!("{} no longer parses", stored.display())];
     };
-    if old == *now {
-        return Vec::new();
-    }
-    let leaves = |c: &ExperimentConfig| -> BTreeMap<String, String> {
-        let t: toml::Table = toml::from_str(&toml::to_string(c).unwrap_or_default()).unwrap_or_default();
-        let mut out = Vec::new();
-        flatten("", &t, &mut out);
-        out.into_iter().map(|(k, v)| (k, v.to_string())).collect()
-    };
-    let (a, b) = (leaves(&old), leaves(now));
-    let keys: BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-    keys.into_iter()
-        .filter(|k| a.get(*k) != b.get(*k))
-        .map(|k| {
-            format!(
-                "{k}: {} -> {}",
-                a.get(k).map(String::as_str).unwrap_or("(unset)"),
-                b.get(k).map(String::as_str).unwrap_or("(unset)")
-            )
-        })
-        .collect()
+    let json = |c: &ExperimentConfig| serde_json::to_value(c).unwrap_or_default();
+    value_differences(&json(&old), &json(now))
+}
+
+/// How a run of the sweep ended (a row of its summary).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RowStatus {
+    /// Every selected episode has an outcome.
+    Finished,
+    /// Some episodes failed on infrastructure (not recorded): resume runs them.
+    Incomplete,
+    /// A stop (budget, fatal error, breaker, signal) kept episodes from running.
+    Stopped,
+    /// Done before this session.
+    Skipped,
+    /// Its results could not be written.
+    Failed,
 }
 
 /// One row of the sweep's summary.
 #[derive(Debug, Clone, Serialize)]
 pub struct SummaryRow {
     pub name: String,
-    /// `finished`, `stopped` (some episodes not recorded: a fatal error), `skipped` (done
-    /// before this session) or `failed` (its results could not be written).
-    pub status: String,
+    pub status: RowStatus,
     pub episodes: usize,
     pub selected: usize,
     pub metrics: Value,
@@ -682,6 +740,9 @@ pub struct SummaryRow {
 pub struct SweepSummary {
     pub name: String,
     pub out: PathBuf,
+    /// How the sweep ended (the exit code follows it).
+    #[serde(skip)]
+    pub end: RunEnd,
     pub rows: Vec<SummaryRow>,
     pub wall_s: f64,
     /// Calls this session sent to the provider (the rest were answered by the cache).
@@ -772,19 +833,12 @@ pub fn plan_table(rows: &[PlanRow]) -> String {
     s
 }
 
-fn now_s() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
-}
-
 /// Expand the sweep and, unless `dry_run`, run it. A dry run checks everything that can be
-/// checked without calling a model (files, keys, values, roles, models, the shared limiters)
-/// and writes nothing.
+/// checked without calling a model (files, keys, values, roles, models, prompts, endpoints,
+/// the shared limiters) and writes nothing.
 pub fn plan(root: &DataRoot, opts: &SweepOptions) -> Result<(Sweep, Vec<PlanRow>), SweepError> {
     let sweep = Sweep::load(&opts.file)?;
-    let mut shared = SharedData::new(root)?;
+    let mut shared = shared_data(root, opts)?;
     let mut rows = Vec::new();
     for run in &sweep.runs {
         let scoring = shared.scoring(run.config.run.dataset.kind(), &run.config.run.split)?;
@@ -813,10 +867,33 @@ pub fn plan(root: &DataRoot, opts: &SweepOptions) -> Result<(Sweep, Vec<PlanRow>
         });
     }
     check_limiters(&sweep.llm)?;
+    preflight(&sweep, &shared)?;
     Ok((sweep, rows))
 }
 
-/// Run (or resume) a sweep. Blocks.
+fn shared_data(root: &DataRoot, opts: &SweepOptions) -> Result<SharedData, EvalError> {
+    let prompts = opts
+        .prompts_dir
+        .clone()
+        .unwrap_or_else(crate::prompts::PromptSet::default_dir);
+    SharedData::with_prompts(root, &prompts)
+}
+
+/// The setup checks of every run (prompts, images, keys, endpoints, followers), before the
+/// sweep directory is claimed.
+fn preflight(sweep: &Sweep, shared: &SharedData) -> Result<(), SweepError> {
+    for r in &sweep.runs {
+        let shown = PathBuf::from(format!("{} (run `{}`)", sweep.file.display(), r.name));
+        let file = r.source.parent().unwrap_or(Path::new(".")).join("(sweep run)");
+        super::preflight::check(&r.config, &file, &shared.prompts).map_err(|e| {
+            SweepError::Invalid(e.to_string().replace(&file.display().to_string(), &shown.display().to_string()))
+        })?;
+    }
+    Ok(())
+}
+
+/// Run (or resume) a sweep. Blocks. The summary's rows say how each run ended;
+/// [`SweepSummary::end`] how the sweep did.
 pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, SweepError> {
     let started = std::time::Instant::now();
     let mut sweep = Sweep::load(&opts.file)?;
@@ -830,82 +907,65 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
             )));
         }
     }
-    std::fs::create_dir_all(&opts.out).map_err(|e| invalid(&opts.out, e))?;
-    let _lock = lock_dir(&opts.out, "sweep")?;
-    let file_abs = std::path::absolute(&sweep.file).unwrap_or_else(|_| sweep.file.clone());
-    let selection = json!({"limit": sweep.limit, "shard": opts.shard.map(|(i, n)| json!({"index": i, "count": n}))});
-    let runs_json: Vec<Value> = sweep
-        .runs
-        .iter()
-        .map(|r| {
-            json!({
-                "name": r.name,
-                "source": r.source.display().to_string(),
-                "set": r.overrides.iter().map(|(k, v)| (k.clone(), serde_json::to_value(v).unwrap_or(Value::Null))).collect::<serde_json::Map<_, _>>(),
+    let mut shared = shared_data(root, opts)?;
+    check_limiters(&sweep.llm)?;
+    preflight(&sweep, &shared)?;
+    let dir = if opts.resume {
+        RunDir::open(&opts.out, DirKind::Sweep)?
+    } else {
+        RunDir::create(&opts.out, DirKind::Sweep, None)?
+    };
+    let cache_dir = resolved(&sweep.llm.cache.dir);
+    let mut manifest = SweepManifest {
+        name: sweep.name.clone(),
+        sweep_file: resolved(&sweep.file),
+        sweep_sha256: sweep.sha256.clone(),
+        selection: SweepSelection {
+            limit: sweep.limit,
+            shard: opts.shard.map(|(index, count)| super::dir::Shard { index, count }),
+        },
+        runs: sweep
+            .runs
+            .iter()
+            .map(|r| SweepRunEntry {
+                name: r.name.clone(),
+                source: r.source.clone(),
+                set: r
+                    .overrides
+                    .iter()
+                    .map(|(k, v)| (k.clone(), serde_json::to_value(v).unwrap_or(Value::Null)))
+                    .collect(),
             })
-        })
-        .collect();
-    let mut manifest = json!({
-        "name": sweep.name,
-        "sweep_file": file_abs.display().to_string(),
-        "sweep_sha256": sweep.sha256,
-        "selection": selection,
-        "runs": runs_json,
-        "git_revision": git_revision(),
-        "started_unix_s": now_s(),
-    });
-    let manifest_path = opts.out.join("sweep.json");
-    if opts.resume {
-        check_resume(&sweep, opts, &mut manifest)?;
-    } else if manifest_path.exists() {
-        return Err(SweepError::Invalid(format!(
-            "{} already holds a sweep: use --resume {} to continue it, or another --out",
-            opts.out.display(),
-            opts.out.display()
-        )));
-    }
-    write_atomic(
-        &manifest_path,
-        serde_json::to_vec_pretty(&manifest).unwrap_or_default().as_slice(),
-    )?;
-
-    // Prepare every run that has something left to do.
-    let mut shared = SharedData::new(root)?;
-    let spend = Arc::new(Ledger::open(sweep.name.clone(), None).map_err(EvalError::from)?);
-    let mut prepared = Vec::new();
-    let mut rows: Vec<Option<SummaryRow>> = vec![None; sweep.runs.len()];
-    let mut order = Vec::new();
-    for (i, r) in sweep.runs.iter().enumerate() {
-        let dir = opts.out.join(&r.name);
-        let (state, recorded, selected) = state_of(&dir)?;
-        if state == RunState::Done {
-            rows[i] = Some(skipped_row(&r.name, &dir, recorded, selected));
-            continue;
+            .collect(),
+        git_revision: git_revision(),
+        started_unix_s: now_unix_s(),
+        resumed_unix_s: Vec::new(),
+        settings: RunSettings {
+            max_usd: opts.max_usd,
+            concurrency: opts.concurrency,
+        },
+        paths: RunPaths {
+            data_dir: Some(resolved(root.path())),
+            cache_dir: Some(cache_dir.clone()),
+            prompts_dir: Some(resolved(shared.prompts.dir())),
+        },
+        other: Default::default(),
+    };
+    let prepared = (|| {
+        if opts.resume {
+            check_resume(&sweep, opts, &mut manifest)?;
         }
-        std::fs::create_dir_all(&dir).map_err(|e| invalid(&dir, e))?;
-        let config_path = std::path::absolute(dir.join("config.toml")).unwrap_or_else(|_| dir.join("config.toml"));
-        if state == RunState::New {
-            write_atomic(&config_path, config_text(&sweep, r).as_bytes())?;
+        let bytes = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
+        dir.write(SweepManifest::FILE, &bytes)?;
+        prepare_runs(&sweep, opts, &mut shared)
+    })();
+    let (spend, prepared, mut rows, order) = match prepared {
+        Ok(p) => p,
+        Err(e) => {
+            dir.abandon();
+            return Err(e);
         }
-        let mut eval_opts = match state {
-            RunState::New => EvalOptions {
-                config: config_path,
-                out: dir.clone(),
-                limit: sweep.limit,
-                shard: opts.shard,
-                ..Default::default()
-            },
-            _ => EvalOptions::resuming(&dir)?,
-        };
-        eval_opts.config = std::path::absolute(&eval_opts.config).unwrap_or(eval_opts.config);
-        let mut run = prepare(&mut shared, &eval_opts, Some(spend.clone()))?;
-        run.max_usd = r.config.llm.max_usd;
-        if state == RunState::Partial {
-            tracing::info!(run = %r.name, recorded, selected, "resuming a partial run");
-        }
-        order.push(i);
-        prepared.push(run);
-    }
+    };
     let concurrency = opts
         .concurrency
         .or(sweep.concurrency)
@@ -915,8 +975,10 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
     let outcomes = if prepared.is_empty() {
         Vec::new()
     } else {
+        let run_configs: Vec<&super::config::RunConfig> = sweep.runs.iter().map(|r| &r.config.run).collect();
+        let (breaker, grace) = SessionPlan::stop_settings(&run_configs);
         let plan = SessionPlan {
-            cache: Arc::new(ResponseCache::new(sweep.llm.cache.mode, sweep.llm.cache.dir.clone())),
+            cache: Arc::new(ResponseCache::new(sweep.llm.cache.mode, cache_dir)),
             llm: sweep.llm.clone(),
             spend: spend.clone(),
             max_usd: opts.max_usd.or(sweep.max_usd),
@@ -924,23 +986,38 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
             concurrency,
             progress: opts.progress,
             chaos: None,
+            breaker,
+            grace,
+            resume_hint: format!("flexvln sweep --resume {}", opts.out.display()),
         };
-        Session::run(&shared, prepared, plan)?
+        match Session::run(&shared, prepared, plan) {
+            Ok(o) => o,
+            Err(e) => {
+                // No run started: the runs' fresh directories are gone; a fresh sweep's too.
+                dir.abandon();
+                return Err(e.into());
+            }
+        }
     };
+    let mut stop: Option<StopCause> = None;
     for (i, outcome) in order.iter().zip(outcomes) {
         let r = &sweep.runs[*i];
-        let dir = opts.out.join(&r.name);
-        let (_, recorded, selected) = state_of(&dir).unwrap_or((RunState::Partial, 0, 0));
+        let rdir = opts.out.join(&r.name);
+        let (_, recorded, selected) = state_of(&rdir).unwrap_or((RunState::Partial, 0, 0));
         rows[*i] = Some(match outcome {
             Ok(s) => {
                 let t = &s.ledger.total;
+                let status = match &s.end {
+                    RunEnd::Complete => RowStatus::Finished,
+                    RunEnd::Incomplete { .. } => RowStatus::Incomplete,
+                    RunEnd::Stopped(c) => {
+                        stop.get_or_insert_with(|| c.clone());
+                        RowStatus::Stopped
+                    }
+                };
                 SummaryRow {
                     name: r.name.clone(),
-                    status: if recorded == selected {
-                        "finished".into()
-                    } else {
-                        "stopped".into()
-                    },
+                    status,
                     episodes: recorded,
                     selected,
                     metrics: s.metrics.clone(),
@@ -948,42 +1025,156 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
                     cache_hits: t.cache_hits,
                     tokens: t.total_tokens(),
                     cost_usd: t.cost_usd,
-                    error: None,
+                    error: match &s.end {
+                        RunEnd::Stopped(c) => Some(c.to_string()),
+                        RunEnd::Incomplete { not_run } => Some(format!(
+                            "{not_run} episodes failed on infrastructure (see failures.jsonl): resume runs them"
+                        )),
+                        RunEnd::Complete => None,
+                    },
                 }
             }
             Err(e) => SummaryRow {
-                status: "failed".into(),
+                status: RowStatus::Failed,
                 error: Some(e.to_string()),
-                ..skipped_row(&r.name, &dir, recorded, selected)
+                ..skipped_row(&r.name, &rdir, recorded, selected)
             },
         });
     }
     let paid = spend.summary().total;
+    let rows: Vec<SummaryRow> = rows.into_iter().flatten().collect();
     let summary = SweepSummary {
         name: sweep.name.clone(),
         out: opts.out.clone(),
-        rows: rows.into_iter().flatten().collect(),
+        end: sweep_end(&rows, stop),
+        rows,
         wall_s: started.elapsed().as_secs_f64(),
         provider_calls: (paid.calls - paid.cache_hits).saturating_sub(paid_before.calls - paid_before.cache_hits),
     };
-    write_atomic(
-        &opts.out.join("summary.json"),
+    dir.write(
+        "summary.json",
         serde_json::to_vec_pretty(&summary).unwrap_or_default().as_slice(),
     )?;
     Ok(summary)
 }
 
+/// How the sweep ended, from its rows: the first stop, else incomplete runs, else complete.
+fn sweep_end(rows: &[SummaryRow], stop: Option<StopCause>) -> RunEnd {
+    if let Some(c) = stop {
+        return RunEnd::Stopped(c);
+    }
+    let not_run: usize = rows
+        .iter()
+        .filter(|r| r.status != RowStatus::Finished && r.status != RowStatus::Skipped)
+        .map(|r| r.selected.saturating_sub(r.episodes).max(1))
+        .sum();
+    if not_run > 0 {
+        RunEnd::Incomplete { not_run }
+    } else {
+        RunEnd::Complete
+    }
+}
+
+type PreparedRuns = (Arc<Ledger>, Vec<PreparedRun>, Vec<Option<SummaryRow>>, Vec<usize>);
+
+/// Prepare every run that has something left to do; a run that fails to prepare leaves no
+/// directory, and the runs prepared before it are abandoned (fresh ones removed).
+fn prepare_runs(sweep: &Sweep, opts: &SweepOptions, shared: &mut SharedData) -> Result<PreparedRuns, SweepError> {
+    let spend = Arc::new(Ledger::open(sweep.name.clone(), None).map_err(EvalError::from)?);
+    let mut prepared: Vec<PreparedRun> = Vec::new();
+    let mut rows: Vec<Option<SummaryRow>> = vec![None; sweep.runs.len()];
+    let mut order = Vec::new();
+    let abandon = |prepared: Vec<PreparedRun>| prepared.into_iter().for_each(PreparedRun::abandon);
+    for (i, r) in sweep.runs.iter().enumerate() {
+        let dir = opts.out.join(&r.name);
+        let (state, recorded, selected) = match state_of(&dir) {
+            Ok(s) => s,
+            Err(e) => {
+                abandon(prepared);
+                return Err(e);
+            }
+        };
+        if state == RunState::Done {
+            rows[i] = Some(skipped_row(&r.name, &dir, recorded, selected));
+            continue;
+        }
+        // A new run's effective experiment goes beside it: what `eval --resume` reads. It is
+        // written before the run directory is claimed, into a directory of the sweep.
+        let config_path = resolved(&dir.join("config.toml"));
+        let eval_opts = match state {
+            RunState::New => {
+                let staged = opts.out.join(format!(".{}.config.toml", r.name));
+                if let Err(e) = crate::files::write_atomic(&staged, config_text(sweep, r).as_bytes()) {
+                    abandon(prepared);
+                    return Err(DirError::io(&staged, e).into());
+                }
+                EvalOptions {
+                    config: resolved(&staged),
+                    out: dir.clone(),
+                    limit: sweep.limit,
+                    shard: opts.shard,
+                    ..Default::default()
+                }
+            }
+            _ => match EvalOptions::resuming(&dir) {
+                Ok(o) => o,
+                Err(e) => {
+                    abandon(prepared);
+                    return Err(e.into());
+                }
+            },
+        };
+        let run = match prepare(shared, &eval_opts, Some(spend.clone()), Some(&opts.out)) {
+            Ok(mut run) => {
+                if state == RunState::New {
+                    // The staged config moves into the claimed directory.
+                    let staged = eval_opts.config.clone();
+                    if let Err(e) = std::fs::rename(&staged, &config_path) {
+                        run.abandon();
+                        abandon(prepared);
+                        return Err(DirError::io(&config_path, e).into());
+                    }
+                    run.config_path = config_path.clone();
+                    let mut m = match Manifest::read(&dir) {
+                        Ok(m) => m,
+                        Err(e) => {
+                            run.abandon();
+                            abandon(prepared);
+                            return Err(e.into());
+                        }
+                    };
+                    m.config_file = config_path.clone();
+                    if let Err(e) = run.dir.write_manifest(&m) {
+                        run.abandon();
+                        abandon(prepared);
+                        return Err(e.into());
+                    }
+                }
+                run
+            }
+            Err(e) => {
+                if state == RunState::New {
+                    let _ = std::fs::remove_file(&eval_opts.config);
+                }
+                abandon(prepared);
+                return Err(e.into());
+            }
+        };
+        if state == RunState::Partial {
+            tracing::info!(run = %r.name, recorded, selected, "resuming a partial run");
+        }
+        order.push(i);
+        prepared.push(run);
+    }
+    Ok((spend, prepared, rows, order))
+}
+
 /// A resumed sweep must expand as it did: the same runs, selection and effective configs.
-/// Keeps the first start time and adds this resume's.
-fn check_resume(sweep: &Sweep, opts: &SweepOptions, manifest: &mut Value) -> Result<(), SweepError> {
-    let old = read_sweep_manifest(&opts.out)?;
+/// Keeps the first start time and adds this resume's; says which settings the flags changed.
+fn check_resume(sweep: &Sweep, opts: &SweepOptions, manifest: &mut SweepManifest) -> Result<(), SweepError> {
+    let old = SweepManifest::read(&opts.out)?;
     let mut differences = Vec::new();
-    let old_names: Vec<&str> = old["runs"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .filter_map(|r| r["name"].as_str())
-        .collect();
+    let old_names: Vec<&str> = old.runs.iter().map(|r| r.name.as_str()).collect();
     let new_names: Vec<&str> = sweep.runs.iter().map(|r| r.name.as_str()).collect();
     for n in old_names.iter().filter(|n| !new_names.contains(n)) {
         differences.push(format!("run `{n}` is no longer in the sweep"));
@@ -991,10 +1182,11 @@ fn check_resume(sweep: &Sweep, opts: &SweepOptions, manifest: &mut Value) -> Res
     for n in new_names.iter().filter(|n| !old_names.contains(n)) {
         differences.push(format!("run `{n}` is new"));
     }
-    if old["selection"] != manifest["selection"] {
+    if old.selection != manifest.selection {
         differences.push(format!(
             "the selection changed: {} -> {}",
-            old["selection"], manifest["selection"]
+            serde_json::to_string(&old.selection).unwrap_or_default(),
+            serde_json::to_string(&manifest.selection).unwrap_or_default()
         ));
     }
     for r in &sweep.runs {
@@ -1013,10 +1205,22 @@ fn check_resume(sweep: &Sweep, opts: &SweepOptions, manifest: &mut Value) -> Res
             differences.join("\n  ")
         )));
     }
-    manifest["started_unix_s"] = old["started_unix_s"].clone();
-    let mut resumed = old["resumed_unix_s"].as_array().cloned().unwrap_or_default();
-    resumed.push(json!(now_s()));
-    manifest["resumed_unix_s"] = json!(resumed);
+    if old.settings != manifest.settings {
+        tracing::info!(
+            "settings of the sweep {} changed by this resume: max_usd {:?} -> {:?}, concurrency {:?} -> {:?}",
+            opts.out.display(),
+            old.settings.max_usd,
+            manifest.settings.max_usd,
+            old.settings.concurrency,
+            manifest.settings.concurrency
+        );
+    }
+    manifest.started_unix_s = old.started_unix_s;
+    manifest.resumed_unix_s = old.resumed_unix_s.clone();
+    manifest.resumed_unix_s.push(now_unix_s());
+    for (k, v) in old.other {
+        manifest.other.entry(k).or_insert(v);
+    }
     Ok(())
 }
 
@@ -1032,7 +1236,7 @@ fn skipped_row(name: &str, dir: &Path, recorded: usize, selected: usize) -> Summ
     let t = &ledger.total;
     SummaryRow {
         name: name.to_string(),
-        status: "skipped".into(),
+        status: RowStatus::Skipped,
         episodes: recorded,
         selected,
         metrics,

@@ -19,6 +19,7 @@ use crate::actors::gateway::{chat, LlmGatewayActor};
 use crate::actors::supervision::{ask_actor, ModelError};
 use crate::llm::reask::{ask_parsed, AskError};
 use crate::llm::structured::ReplySchema;
+use crate::agents::{EndReason, FailureClass};
 use crate::llm::{ChatRequest, LlmConfig, LlmError, Message};
 use crate::prompts::{PromptError, PromptSet};
 
@@ -114,18 +115,69 @@ pub enum Stop {
     Skybox(#[from] crate::agents::flexvln::perception::skybox::SkyboxError),
     #[error("no model for role `{0}`")]
     NoModel(&'static str),
+    /// An input the episode needs is missing or wrong (its start viewpoint, a model file):
+    /// not the agent's failure.
+    #[error("{0}")]
+    Input(String),
+    /// The agent's own failure (e.g. it chose a viewpoint it cannot reach).
     #[error("{0}")]
     Other(String),
 }
 
 impl Stop {
+    /// Whether this ends the agent's episode as its own failure (an outcome), an outage or
+    /// missing input (run again), or a fatal error (the run stops). Typed all the way down:
+    /// the gateway's error, the model actors' errors, the re-ask bound.
+    pub fn class(&self) -> FailureClass {
+        match self {
+            Stop::Ask(a) | Stop::Model(ModelError::Llm(a)) => ask_class(a),
+            // A model actor that failed (an ONNX run, a follower server down or answering
+            // nonsense, a missing observation) or kept crashing: not the agent's doing.
+            Stop::Model(ModelError::Failed(_) | ModelError::Crashed(_)) => FailureClass::Infrastructure,
+            // A prompt file or a skybox image that is not there; a role without a model.
+            Stop::Prompt(_) | Stop::Skybox(_) | Stop::Input(_) => FailureClass::Infrastructure,
+            Stop::NoModel(_) => FailureClass::Fatal,
+            Stop::Other(_) => FailureClass::Agent,
+        }
+    }
+
     /// The gateway's error, when it says the run cannot go on (bad key, no quota, budget).
     pub fn is_fatal(&self) -> bool {
-        let llm: Option<&LlmError> = match self {
-            Stop::Ask(AskError::Llm(l)) | Stop::Model(ModelError::Llm(AskError::Llm(l))) => Some(l),
-            _ => None,
-        };
-        llm.is_some_and(LlmError::is_fatal)
+        matches!(self.class(), FailureClass::Fatal | FailureClass::Budget)
+    }
+
+    /// The end reason of an episode this stopped.
+    pub fn end_reason(&self) -> EndReason {
+        self.class().end_reason()
+    }
+}
+
+/// The class of a failed ask: an unusable reply after the re-asks is the agent's; the
+/// gateway's errors are outages (retries exhausted) or fatal.
+fn ask_class(a: &AskError) -> FailureClass {
+    match a {
+        AskError::Unparseable { .. } => FailureClass::Agent,
+        AskError::Llm(l) => llm_class(l),
+    }
+}
+
+/// The class of a gateway error.
+pub fn llm_class(l: &LlmError) -> FailureClass {
+    if matches!(l, LlmError::BudgetExhausted { .. }) {
+        return FailureClass::Budget;
+    }
+    if l.is_fatal() || matches!(l, LlmError::UnknownModel { .. }) {
+        return FailureClass::Fatal;
+    }
+    match l {
+        // The request itself was refused (a 4xx other than 408/409/429): asking again sends
+        // the same request, so it is the episode's outcome, as an unusable reply is.
+        LlmError::Failed {
+            status: Some(s), ..
+        } if (400..500).contains(s) && !matches!(s, 408 | 409 | 425 | 429) => FailureClass::Agent,
+        // No answer, timeouts, 5xx, 429 beyond the retry budget, malformed replies; the
+        // gateway restarting.
+        _ => FailureClass::Infrastructure,
     }
 }
 

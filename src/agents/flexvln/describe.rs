@@ -4,8 +4,10 @@
 //!   `{directional phrase} to {object}, facing toward {scene}`; the phrase follows the paper's
 //!   rule ([`crate::env::describe_move`]); `go upstairs` / `go downstairs` moves are written
 //!   without object and scene, as in the paper. The object is one annotated within 3 m of the
-//!   next viewpoint, chosen by a seeded draw (the paper picks at random); the scene is the next
-//!   viewpoint's current position when known, else the objects ahead there.
+//!   next viewpoint, chosen by the episode's seeded draw (the paper picks at random); the scene
+//!   is what the caller gives for the next viewpoint, else the objects there. The caller
+//!   gives only what the episode itself knows: never a run-wide memo, whose content would
+//!   depend on which episode ran first.
 //! - Trajectory description #1: `Turn {angle} degrees. Move {distance} meters.`
 
 use rand::Rng;

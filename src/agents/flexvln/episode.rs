@@ -29,7 +29,7 @@ use crate::env::{NavGraph, NodeIx};
 pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
     let mut rec = EpisodeRecord::new(&ep);
     let Some(graph) = shared.graphs.get(&ep.scan).cloned() else {
-        rec.end_reason = EndReason::Error;
+        rec.end_reason = EndReason::Infrastructure;
         rec.error = Some(format!("no graph loaded for scan {}", ep.scan));
         return rec;
     };
@@ -58,11 +58,7 @@ pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
     // Remote followers close the episode's session.
     shared.followers.end_episode(&ep.instr_id);
     if let Err(e) = outcome {
-        rec.end_reason = if e.is_fatal() {
-            EndReason::Fatal
-        } else {
-            EndReason::Error
-        };
+        rec.end_reason = e.end_reason();
         rec.error = Some(e.to_string());
         // The walk so far is still a trajectory; a locator failure keeps the navigation.
         if shared.locator.applies(&ep) && rec.pred_obj_id.is_none() {
@@ -104,7 +100,7 @@ impl<'a> Walk<'a> {
         self.cur = self
             .graph
             .require(&self.ep.start)
-            .map_err(|e| Stop::Other(e.to_string()))?;
+            .map_err(|e| Stop::Input(e.to_string()))?;
         self.visited = vec![self.cur];
         Ok(())
     }
@@ -309,12 +305,14 @@ impl<'a> Walk<'a> {
         mv
     }
 
+    /// A move as text. Only what this episode can know goes in: the objects annotated at
+    /// `to` and the episode's own draws, never a run-wide memo (which episode asked first
+    /// would change the text, and so the requests).
     fn describe(&mut self, from: NodeIx, to: NodeIx, heading: f64) -> MoveText {
         let names = self.s.objects.visible_names(&self.ep.scan, self.graph.id(to));
-        let position = self.s.perception.known_position(&self.ep.scan, self.graph.id(to));
         let at_to = Surroundings {
             objects: &names,
-            position: position.as_deref(),
+            position: None,
         };
         describe::describe(self.graph, from, to, heading, &at_to, &mut self.rng)
     }

@@ -93,6 +93,41 @@ impl Settings {
         }
         r
     }
+
+    /// The prompt files (names under `prompts/`, without `.txt`) the roles of
+    /// [`Settings::roles_needed`] read; `structured(role)`: the role's model answers in
+    /// JSON-schema mode (then its `_json` variants are read). Checked before a run starts.
+    pub fn prompts_needed(&self, reverie: bool, structured: impl Fn(&str) -> bool) -> Vec<String> {
+        let mut out = Vec::new();
+        for role in self.roles_needed(reverie) {
+            let json = structured(role);
+            let v = |n: &str| ask::variant(json, n);
+            match role {
+                "planner" => {
+                    for n in planner::PRINCIPLE {
+                        out.push(if n == "planner/output_requirements" {
+                            v(n)
+                        } else {
+                            n.to_string()
+                        });
+                    }
+                    out.push("planner/user".into());
+                }
+                "perception" if self.perception.source == PerceptionSource::Vlm => {
+                    out.extend(perception::vlm::PROMPTS.iter().map(|n| n.to_string()));
+                }
+                "perception" => {
+                    out.push(v("perception/position_system"));
+                    out.push("perception/position_user".into());
+                }
+                other => {
+                    out.push(v(&format!("{other}/system")));
+                    out.push(format!("{other}/user"));
+                }
+            }
+        }
+        out
+    }
 }
 
 /// What the agent is started with for one run.

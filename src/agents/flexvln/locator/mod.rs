@@ -118,7 +118,7 @@ impl Locator {
                 here[ranked.first().map(|r| r.0).unwrap_or(0)].obj_id.clone()
             }
             (false, None) => {
-                return Err(Stop::Other(
+                return Err(Stop::Input(
                     "the locator needs the embedding model (scripts/setup_models.sh)".into(),
                 ))
             }

@@ -46,8 +46,10 @@ pub struct Perception {
     config: PerceptionConfig,
     objects: Arc<ObjectIndex>,
     actor: Addr<PerceptionActor>,
-    /// Current position per (scan, viewpoint), inferred once per run. Guards of these maps
-    /// are never held across an `.await`: each is read or written in one statement.
+    /// Current position per (scan, viewpoint), inferred once per run (the request depends on
+    /// the viewpoint only, so which episode asks first changes nothing an episode sends; the
+    /// move descriptions never read it). Guards of these maps are never held across an
+    /// `.await`: each is read or written in one statement.
     positions: DashMap<(String, String), String>,
     /// `vlm` perceptions per (scan, viewpoint, heading bucket).
     vlm: DashMap<(String, String, u16), Arc<VlmView>>,
@@ -120,13 +122,6 @@ impl Perception {
         Ok(Some(
             self.vlm_view(ask, graph, ix, heading).await?.images[sector as usize].clone(),
         ))
-    }
-
-    /// The current position at `viewpoint`, if perception has inferred it.
-    pub fn known_position(&self, scan: &str, viewpoint: &str) -> Option<String> {
-        self.positions
-            .get(&(scan.to_string(), viewpoint.to_string()))
-            .map(|p| p.clone())
     }
 
     /// The `vlm` perception of `ix` at `heading`'s bucket, memoised.

@@ -59,8 +59,8 @@ pub fn parse(s: &str) -> Result<String, String> {
     }
     for line in s.lines() {
         let l = line.trim().trim_matches('*').trim();
-        if l.len() > 8 && l[..8].eq_ignore_ascii_case("position") {
-            let v = l[8..]
+        if let Some(rest) = structured::strip_label(l, "position") {
+            let v = rest
                 .trim_start_matches(|c: char| c == '*' || c == ':' || c.is_whitespace())
                 .trim_matches(|c: char| c == '.' || c == '*' || c.is_whitespace());
             if !v.is_empty() {

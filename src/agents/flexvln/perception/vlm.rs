@@ -18,7 +18,7 @@ use crate::agents::flexvln::ask::{Asker, Question, Role, Stop};
 use crate::benchmark::objects::ObjectIndex;
 use crate::env::geometry::Sector;
 use crate::env::{NavGraph, NodeIx};
-use crate::llm::structured::ReplySchema;
+use crate::llm::structured::{self, ReplySchema};
 use crate::llm::{Message, Part};
 use crate::prompts::{PromptError, PromptSet};
 
@@ -37,11 +37,11 @@ pub fn parse_descriptions(reply: &str) -> Result<[String; 4], String> {
         let l = line.trim().trim_matches('*').trim();
         for s in Sector::ALL {
             let name = s.name();
-            if l.len() > name.len() && l[..name.len()].eq_ignore_ascii_case(name) {
-                let rest = l[name.len()..]
+            if let Some(after) = structured::strip_label(l, name) {
+                let rest = after
                     .trim_start_matches(|c: char| c == '*' || c == ':' || c.is_whitespace())
                     .trim();
-                if !rest.is_empty() && l[name.len()..].trim_start_matches('*').starts_with(':') {
+                if !rest.is_empty() && after.trim_start_matches('*').starts_with(':') {
                     out[s as usize] = Some(rest.trim_end_matches('.').to_string());
                 }
             }
@@ -70,7 +70,7 @@ pub struct Describe;
 pub struct Locate;
 
 /// The hash of every prompt of the conversation (both rounds' requests carry it).
-const PROMPTS: [&str; 3] = [
+pub const PROMPTS: [&str; 3] = [
     "perception/describe_system",
     "perception/describe_user",
     "perception/locate_user",
