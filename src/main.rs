@@ -9,6 +9,7 @@ use std::process::ExitCode;
 
 use flexvln::agent::baseline::{self, BaselineAgent};
 use flexvln::benchmark::score::{score_file, ScoreOptions, ScoreReport, ScoringContext};
+use flexvln::benchmark::stats::{self, CiMethod, CiOptions, IntervalSet};
 use flexvln::benchmark::{datasets, metrics, submission, DatasetKind};
 use flexvln::datadir::DataRoot;
 
@@ -66,6 +67,9 @@ enum Command {
     /// Write one self-contained HTML page (and Markdown) of run directories: metric tables,
     /// cost, latency, failure reasons, trajectory plots
     Report(ReportArgs),
+    /// Compare two run directories over their common episodes: B − A per metric with its
+    /// bootstrap interval, exact McNemar (SR, OSR, RGS) and sign-flip (the others) tests
+    Compare(CompareArgs),
     /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
     Llm {
         #[command(subcommand)]
@@ -87,6 +91,49 @@ struct ReportArgs {
     /// Plot exactly these episodes (comma-separated ids) instead
     #[arg(long, value_delimiter = ',', value_name = "ID,...")]
     plot_episodes: Option<Vec<String>>,
+    #[command(flatten)]
+    ci: CiArgs,
+}
+
+/// How the confidence intervals are made (docs/statistics.md).
+#[derive(Args)]
+struct CiArgs {
+    /// Bootstrap of the 95 % intervals: auto (whole scans where episodes share scans, else
+    /// episodes), episodes, or scans
+    #[arg(long = "ci", value_enum, value_name = "METHOD", default_value_t = CiMethod::Auto)]
+    ci_method: CiMethod,
+    /// Bootstrap resamples (and random sign patterns of the sign-flip tests)
+    #[arg(long, value_name = "N", default_value_t = stats::DEFAULT_RESAMPLES)]
+    resamples: usize,
+    /// Seed of the resamples
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    ci_seed: u64,
+}
+
+impl CiArgs {
+    fn options(&self) -> Result<CiOptions> {
+        let o = CiOptions {
+            method: self.ci_method,
+            resamples: self.resamples,
+            seed: self.ci_seed,
+            ..Default::default()
+        };
+        o.validate().map_err(|e| anyhow::anyhow!("--{e}"))?;
+        Ok(o)
+    }
+}
+
+#[derive(Args)]
+struct CompareArgs {
+    /// Run A (the base): a run directory written by `eval`, `merge` or `sweep`
+    a: PathBuf,
+    /// Run B: the differences are B − A
+    b: PathBuf,
+    /// Print one JSON object
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    ci: CiArgs,
 }
 
 #[derive(Args)]
@@ -170,6 +217,10 @@ struct SweepArgs {
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
+    /// The run the summary compares every other run with (paired differences with intervals
+    /// and tests; overrides the sweep file's `[sweep] base`)
+    #[arg(long, value_name = "RUN")]
+    base: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -285,6 +336,8 @@ struct ScoreArgs {
     /// Also write per-episode metric rows (JSON lines) to this file
     #[arg(long, value_name = "FILE")]
     per_episode: Option<PathBuf>,
+    #[command(flatten)]
+    ci: CiArgs,
     /// The submission file
     file: PathBuf,
 }
@@ -381,6 +434,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Report(args) => report(&root, args),
+        Command::Compare(args) => {
+            let c = flexvln::report::compare::compare_dirs(&root, &args.a, &args.b, &args.ci.options()?)?;
+            if args.json {
+                println!("{}", serde_json::to_string(&c.to_json())?);
+            } else {
+                print!("{}", c.text());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Llm { cmd } => match cmd {
             LlmCommand::Bench(args) => llm_bench(args),
             LlmCommand::Ledger { file, json } => llm_ledger(&file, json),
@@ -395,6 +457,7 @@ fn report(root: &DataRoot, args: ReportArgs) -> Result<ExitCode> {
         runs: args.runs,
         plots: args.plots,
         plot_episodes: args.plot_episodes,
+        ci: args.ci.options()?,
     };
     let r = flexvln::report::build(root, &opts)?;
     let md = args.out.with_extension("md");
@@ -439,6 +502,7 @@ fn load_context(root: &DataRoot, split: &SplitArgs) -> Result<ScoringContext> {
 }
 
 fn score(root: &DataRoot, args: ScoreArgs) -> Result<ExitCode> {
+    let ci = args.ci.options()?;
     let ctx = load_context(root, &args.split)?;
     let opts = ScoreOptions {
         expand: args.expand,
@@ -455,14 +519,14 @@ fn score(root: &DataRoot, args: ScoreArgs) -> Result<ExitCode> {
     }
     let mut stdout = std::io::stdout().lock();
     if args.json {
-        writeln!(stdout, "{}", serde_json::to_string(&report.to_json())?)?;
+        writeln!(stdout, "{}", serde_json::to_string(&report.to_json_with(&ci))?)?;
     } else {
-        write!(stdout, "{}", render_table(&report))?;
+        write!(stdout, "{}", render_table(&report, &report.intervals(&ci)))?;
     }
     Ok(ExitCode::SUCCESS)
 }
 
-fn render_table(r: &ScoreReport) -> String {
+fn render_table(r: &ScoreReport, ci: &IntervalSet) -> String {
     let mut s = format!("{} {}: {} episodes", r.dataset, r.split, r.episodes);
     if r.episodes != r.total {
         s.push_str(&format!(
@@ -503,6 +567,27 @@ fn render_table(r: &ScoreReport) -> String {
             .collect::<Vec<_>>()
             .join(", ")
     ));
+    if !ci.intervals.is_empty() {
+        s.push_str(&format!(
+            "{} % intervals ({}):\n",
+            stats::fmt_level(ci.level),
+            ci.describe()
+        ));
+        for k in &keys {
+            if let Some(i) = ci.get(k) {
+                s.push_str(&format!(
+                    "{:>8} {:>8.2}  [{:.2}, {:.2}]\n",
+                    k.to_uppercase(),
+                    r.summary.get(k).unwrap_or(0.0),
+                    i.lo,
+                    i.hi
+                ));
+            }
+        }
+        if let Some(n) = &ci.note {
+            s.push_str(&format!("note: {n}\n"));
+        }
+    }
     if r.expanded_steps > 0 {
         s.push_str(&format!("--expand inserted {} viewpoints\n", r.expanded_steps));
     }
@@ -797,6 +882,7 @@ fn run_sweep(root: &DataRoot, args: SweepArgs) -> Result<ExitCode> {
     };
     opts.concurrency = args.concurrency;
     opts.max_usd = args.max_usd;
+    opts.base = args.base.clone();
     opts.progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
     if args.dry_run {
         let (s, rows) = sweep::plan(root, &opts)?;

@@ -22,6 +22,32 @@ pub fn shared_data() -> Option<PathBuf> {
     }
 }
 
+/// The Python interpreter the tests run (`FLEXVLN_PYTHON`, default `python3`; scripts/test.sh
+/// points it at its virtualenv), checked to import `modules`: when it cannot, the test fails
+/// saying how to install them (never a silent pass).
+pub fn python(modules: &[&str]) -> String {
+    let py = std::env::var("FLEXVLN_PYTHON")
+        .ok()
+        .filter(|p| !p.is_empty())
+        .unwrap_or_else(|| "python3".into());
+    let import = format!("import {}", modules.join(", "));
+    match Command::new(&py).args(["-c", &import]).output() {
+        Ok(o) if o.status.success() => py,
+        outcome => {
+            let why = match outcome {
+                Ok(o) => String::from_utf8_lossy(&o.stderr).trim().to_string(),
+                Err(e) => e.to_string(),
+            };
+            panic!(
+                "this test runs Python with {}, and `{py} -c '{import}'` failed ({why}): run scripts/test.sh \
+                 (it installs them into the virtualenv ${{FLEXVLN_CACHE:-~/.cache/flexvln}}/venv and exports \
+                 FLEXVLN_PYTHON), or set FLEXVLN_PYTHON to a python that has them",
+                modules.join(", ")
+            )
+        }
+    }
+}
+
 /// Run the real `flexvln` binary.
 pub fn flexvln(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_flexvln"))

@@ -17,5 +17,6 @@ mod pipeline;
 mod rate_limits;
 mod render;
 mod report;
+mod stats;
 mod structured;
 mod sweep;

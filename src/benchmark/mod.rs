@@ -8,14 +8,19 @@
 //!   their aggregation (summed, then divided; never averages of averages).
 //! - [`submission`]: the official submission formats, parsed and validated.
 //! - [`score`]: `flexvln score`: a submission against a split.
+//! - [`stats`]: bootstrap confidence intervals of the aggregates, over episodes or scans.
+//! - [`compare`]: paired comparison of two runs (differences, intervals, McNemar and
+//!   sign-flip tests).
 //! - [`record`]: typed access to JSON records with errors that name file, record and field.
 
+pub mod compare;
 pub mod datasets;
 pub mod episode;
 pub mod metrics;
 pub mod objects;
 pub mod record;
 pub mod score;
+pub mod stats;
 pub mod submission;
 pub mod subset;
 

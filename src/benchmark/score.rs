@@ -17,6 +17,7 @@ use super::episode::{DatasetKind, Episode};
 use super::metrics::{self, EpisodeMetrics, MetricError, Outcome, Summary};
 use super::objects::ObjectIndex;
 use super::record::DatasetError;
+use super::stats::{CiOptions, IntervalSet, Sample};
 use super::submission::{self, Entry};
 use crate::datadir::DataRoot;
 use crate::env::{GraphError, GraphStore, NavGraph, NodeIx};
@@ -111,6 +112,8 @@ pub struct ScoreReport {
     pub missing: Vec<String>,
     pub summary: Summary,
     pub rows: Vec<EpisodeMetrics>,
+    /// The scan of each row (`scans[i]` of `rows[i]`), for the scan bootstrap.
+    pub scans: Vec<String>,
     /// Viewpoints inserted by `expand`.
     pub expanded_steps: usize,
     /// Things that do not invalidate the submission but that a user should know.
@@ -120,8 +123,19 @@ pub struct ScoreReport {
 }
 
 impl ScoreReport {
-    /// The one-object JSON of `flexvln score --json`: `episodes` and the metric keys.
+    /// The bootstrap intervals of every metric (see [`super::stats`]).
+    pub fn intervals(&self, opts: &CiOptions) -> IntervalSet {
+        IntervalSet::compute(&Sample::from_rows(&self.rows, &self.scans), opts)
+    }
+
+    /// The one-object JSON of `flexvln score --json` with the default intervals.
     pub fn to_json(&self) -> serde_json::Value {
+        self.to_json_with(&CiOptions::default())
+    }
+
+    /// The one-object JSON of `flexvln score --json`: `episodes`, the metric keys and `ci`,
+    /// each metric's interval made with `opts`.
+    pub fn to_json_with(&self, opts: &CiOptions) -> serde_json::Value {
         let mut m = serde_json::Map::new();
         m.insert("dataset".into(), self.dataset.name().into());
         m.insert("split".into(), self.split.clone().into());
@@ -147,6 +161,9 @@ impl ScoreReport {
         }
         if !self.warnings.is_empty() {
             m.insert("warnings".into(), self.warnings.clone().into());
+        }
+        if !self.rows.is_empty() {
+            m.insert("ci".into(), self.intervals(opts).to_json(self.dataset.metric_keys()));
         }
         serde_json::Value::Object(m)
     }
@@ -233,6 +250,7 @@ pub fn score_entries(
     }
 
     let mut rows = Vec::with_capacity(entries.len());
+    let mut scans = Vec::with_capacity(entries.len());
     let mut not_annotated = 0usize;
     for (episode, slot) in ctx.episodes.iter().zip(&paths) {
         let Some((path, entry)) = slot else { continue };
@@ -254,6 +272,7 @@ pub fn score_entries(
             obj_elevation: entry.obj_elevation,
         };
         rows.push(metrics::evaluate(graph, ctx.objects.as_deref(), episode, &outcome)?);
+        scans.push(episode.scan.clone());
     }
     let mut warnings = Vec::new();
     if not_annotated > 0 {
@@ -269,6 +288,7 @@ pub fn score_entries(
         missing,
         summary: Summary::from_rows(&rows),
         rows,
+        scans,
         expanded_steps,
         warnings,
         reconstructed: ctx.episodes.iter().any(|e| e.reconstructed),

@@ -9,6 +9,7 @@
 //! concurrency = 64            # episodes in flight across the sweep (default: the largest run.concurrency)
 //! max_usd = 40.0              # optional: the budget of the whole sweep
 //! limit = 20                  # optional: only the first N episodes of every run (a smoke test)
+//! base = "full"               # optional: the run the summary compares every other run with
 //!
 //! [set]                       # overrides for every run, dotted keys of the experiment file
 //! "run.subset" = "ablation100"
@@ -48,6 +49,12 @@
 //! <out>/<run>/config.toml   the run's effective experiment (what `eval --resume <out>/<run>` reads)
 //! <out>/<run>/...           an ordinary run directory (manifest, episodes, ledger, submission, metrics)
 //! ```
+//!
+//! With a base run (`[sweep] base`, or `flexvln sweep --base NAME`, which wins; a name that is
+//! not one of the sweep's runs is an error listing them), the summary gives each other run of
+//! the same dataset and split its paired differences to the base over their common episodes
+//! (`vs_base` in summary.json: [`crate::benchmark::compare::Comparison`], default intervals;
+//! a table after the summary's, `*` where the interval excludes 0 and the test rejects).
 //!
 //! `flexvln sweep --resume <out>` continues: finished runs are skipped, partial ones resumed
 //! (the run directory's own resume: finished episodes kept, fatal ones run again), the rest
@@ -95,6 +102,7 @@ struct SweepSection {
     concurrency: Option<usize>,
     max_usd: Option<f64>,
     limit: Option<usize>,
+    base: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -152,6 +160,8 @@ pub struct Sweep {
     pub concurrency: Option<usize>,
     pub max_usd: Option<f64>,
     pub limit: Option<usize>,
+    /// The run the summary compares the others with (`[sweep] base`).
+    pub base: Option<String>,
     pub runs: Vec<PlannedRun>,
     /// The one gateway's configuration: every run's models, the common retry and cache.
     pub llm: LlmConfig,
@@ -411,6 +421,9 @@ impl Sweep {
             });
         }
         let llm = session_llm(file, &runs)?;
+        if let Some(b) = &parsed.sweep.base {
+            check_base(&runs, b).map_err(|e| invalid(file, format!("sweep.base: {e}")))?;
+        }
         Ok(Sweep {
             file: file.to_path_buf(),
             sha256: hex::encode(Sha256::digest(text.as_bytes())),
@@ -418,10 +431,23 @@ impl Sweep {
             concurrency: parsed.sweep.concurrency,
             max_usd: parsed.sweep.max_usd,
             limit: parsed.sweep.limit,
+            base: parsed.sweep.base.clone(),
             runs,
             llm,
         })
     }
+}
+
+/// `base` must name one of the runs.
+fn check_base(runs: &[PlannedRun], base: &str) -> Result<(), String> {
+    if runs.iter().any(|r| r.name == base) {
+        return Ok(());
+    }
+    let names: Vec<&str> = runs.iter().map(|r| r.name.as_str()).collect();
+    Err(format!(
+        "`{base}` is not a run of this sweep (its runs: {})",
+        names.join(", ")
+    ))
 }
 
 /// The experiment `source` with `overrides` applied, parsed and checked like a file.
@@ -552,6 +578,8 @@ pub struct SweepOptions {
     pub limit: Option<usize>,
     pub shard: Option<(usize, usize)>,
     pub progress: bool,
+    /// The run to compare the others with (overrides `[sweep] base`).
+    pub base: Option<String>,
 }
 
 impl SweepOptions {
@@ -670,6 +698,9 @@ pub struct SummaryRow {
     pub tokens: u64,
     pub cost_usd: f64,
     pub error: Option<String>,
+    /// Paired differences to the base run (absent for the base itself and without a base).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vs_base: Option<Value>,
 }
 
 /// What a sweep did (or, for a dry run, would do).
@@ -681,6 +712,9 @@ pub struct SweepSummary {
     pub wall_s: f64,
     /// Calls this session sent to the provider (the rest were answered by the cache).
     pub provider_calls: u64,
+    /// The run the others are compared with.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub base: Option<String>,
 }
 
 /// A dry run's view of one run.
@@ -737,6 +771,66 @@ impl SweepSummary {
             if let Some(e) = &r.error {
                 s.push_str(&format!("{:<width$}  error: {e}\n", ""));
             }
+        }
+        if let Some(base) = &self.base {
+            s.push_str(&self.differences_table(base, &keys, width));
+        }
+        s
+    }
+
+    /// Each run's paired differences to the base run (from `vs_base`).
+    fn differences_table(&self, base: &str, keys: &[&str], width: usize) -> String {
+        let keys: Vec<&str> = keys.iter().copied().filter(|k| *k != "tl").collect();
+        let mut s = format!(
+            "\ndifferences to base `{base}` (B − A over the episodes both recorded; * = the interval excludes 0 and the test rejects at 5 %):\n{:<width$}  {:>9}",
+            "run", "common"
+        );
+        for k in &keys {
+            s.push_str(&format!(" {:>22}", k.to_uppercase()));
+        }
+        s.push('\n');
+        let mut described = None;
+        for r in self.rows.iter().filter(|r| r.name != base) {
+            let Some(v) = &r.vs_base else { continue };
+            if let Some(e) = v.get("error").and_then(Value::as_str) {
+                s.push_str(&format!("{:<width$}  not compared: {e}\n", r.name));
+                continue;
+            }
+            described.get_or_insert_with(|| {
+                format!(
+                    "{} % paired bootstrap over {}, {} resamples, seed {}",
+                    v["level"]
+                        .as_f64()
+                        .map(crate::benchmark::stats::fmt_level)
+                        .unwrap_or_default(),
+                    if v["method"] == "scans" {
+                        format!("{} scans", v["clusters"])
+                    } else {
+                        format!("{} episodes", v["common"])
+                    },
+                    v["resamples"],
+                    v["seed"]
+                )
+            });
+            s.push_str(&format!("{:<width$}  {:>9}", r.name, v["common"].to_string()));
+            let metrics = v["metrics"].as_array().cloned().unwrap_or_default();
+            for k in &keys {
+                match metrics.iter().find(|m| m["key"] == *k) {
+                    Some(m) => {
+                        let f = |x: &str| m[x].as_f64().unwrap_or(0.0);
+                        let mark = if m["significant"] == true { "*" } else { " " };
+                        s.push_str(&format!(
+                            " {:>22}",
+                            format!("{:+.2}{mark} [{:+.1}, {:+.1}]", f("diff"), f("lo"), f("hi"))
+                        ));
+                    }
+                    None => s.push_str(&format!(" {:>22}", "-")),
+                }
+            }
+            s.push('\n');
+        }
+        if let Some(d) = described {
+            s.push_str(&format!("(intervals: {d}; p-values in summary.json)\n"));
         }
         s
     }
@@ -807,6 +901,9 @@ pub fn plan(root: &DataRoot, opts: &SweepOptions) -> Result<(Sweep, Vec<PlanRow>
             recorded,
         });
     }
+    if let Some(b) = &opts.base {
+        check_base(&sweep.runs, b).map_err(|e| SweepError::Invalid(format!("--base: {e}")))?;
+    }
     crate::pipeline::run::check_limiters(&sweep.llm)?;
     Ok((sweep, rows))
 }
@@ -817,6 +914,10 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
     let mut sweep = Sweep::load(&opts.file)?;
     if opts.limit.is_some() {
         sweep.limit = opts.limit;
+    }
+    let base = opts.base.clone().or_else(|| sweep.base.clone());
+    if let Some(b) = &opts.base {
+        check_base(&sweep.runs, b).map_err(|e| SweepError::Invalid(format!("--base: {e}")))?;
     }
     if let Some((i, n)) = opts.shard {
         if n == 0 || i >= n {
@@ -984,6 +1085,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
                     tokens: t.total_tokens(),
                     cost_usd: t.cost_usd,
                     error: None,
+                    vs_base: None,
                 }
             }
             Err(e) => SummaryRow {
@@ -994,10 +1096,15 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
         });
     }
     let paid = spend.summary().total;
+    let mut rows: Vec<SummaryRow> = rows.into_iter().flatten().collect();
+    if let Some(base) = &base {
+        crate::report::compare::differences_to_base(&mut shared, &opts.out, base, &mut rows);
+    }
     let summary = SweepSummary {
         name: sweep.name.clone(),
         out: opts.out.clone(),
-        rows: rows.into_iter().flatten().collect(),
+        base,
+        rows,
         wall_s: started.elapsed().as_secs_f64(),
         provider_calls: (paid.calls - paid.cache_hits).saturating_sub(paid_before.calls - paid_before.cache_hits),
     };
@@ -1029,5 +1136,6 @@ fn skipped_row(name: &str, dir: &Path, recorded: usize, selected: usize) -> Summ
         tokens: t.total_tokens(),
         cost_usd: t.cost_usd,
         error: None,
+        vs_base: None,
     }
 }

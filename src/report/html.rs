@@ -96,6 +96,10 @@ const PAGE_SCRIPT: &str = r#"
 "#;
 
 fn section(s: &mut String, id: &str, title: &str, tables: &[&Table]) {
+    // Only the comparisons can be empty (a report of runs that share no split).
+    if tables.is_empty() {
+        return;
+    }
     let _ = write!(s, "<section id=\"{id}\">\n<h2>{}</h2>\n", escape_html(title));
     for t in tables {
         s.push_str(&t.html());

@@ -21,6 +21,7 @@
 //! flexvln report runs/rvu-gpt4o runs/rvu-gpt4o-mini --out report.html   # + report.md
 //! ```
 
+pub mod compare;
 pub mod html;
 pub mod load;
 pub mod plot;
@@ -29,8 +30,10 @@ pub mod tables;
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::path::PathBuf;
 
+use crate::benchmark::compare::CompareError;
 use crate::benchmark::metrics::EpisodeMetrics;
-use crate::benchmark::score::{score_entries, ScoreError, ScoreOptions, ScoringContext};
+use crate::benchmark::score::{score_entries, ScoreError, ScoreOptions, ScoreReport, ScoringContext};
+use crate::benchmark::stats::CiOptions;
 use crate::benchmark::DatasetKind;
 use crate::datadir::DataRoot;
 use crate::llm::LedgerSummary;
@@ -58,6 +61,8 @@ pub enum ReportError {
     Eval(#[from] EvalError),
     #[error(transparent)]
     Score(#[from] ScoreError),
+    #[error(transparent)]
+    Compare(#[from] CompareError),
     #[error("{0}")]
     Usage(String),
 }
@@ -69,6 +74,8 @@ pub struct ReportOptions {
     pub plots: usize,
     /// Plot exactly these episodes (in every run that has them) instead.
     pub plot_episodes: Option<Vec<String>>,
+    /// The metric tables' intervals and the paired comparisons.
+    pub ci: CiOptions,
 }
 
 /// One run, read and scored.
@@ -78,6 +85,8 @@ pub struct AnalysedRun {
     pub summary: RunSummary,
     /// Per-episode metrics by id, recomputed from the records.
     pub rows: HashMap<String, EpisodeMetrics>,
+    /// The records scored (split order, with each row's scan).
+    pub scored: ScoreReport,
     /// Outcome of each record (same order as `files.records`, which is split order).
     pub outcomes: Vec<String>,
     /// Indices into `files.records` to plot.
@@ -142,7 +151,7 @@ pub fn build(root: &DataRoot, opts: &ReportOptions) -> Result<Report, ReportErro
         let ctx = &contexts[&(f.manifest.dataset, f.manifest.split.clone())];
         runs.push(analyse(f, ctx, opts)?);
     }
-    let tables = all_tables(&runs);
+    let tables = all_tables(&runs, &opts.ci);
     let html = html::page(&runs, &contexts, &tables);
     let markdown = markdown(&runs, &tables);
     let plots = runs.iter().map(|r| r.plots.len()).sum();
@@ -155,10 +164,11 @@ pub fn build(root: &DataRoot, opts: &ReportOptions) -> Result<Report, ReportErro
 }
 
 /// The tables of the page, in order: runs, metrics, cost, cost by role, latency, outcomes.
-fn all_tables(runs: &[AnalysedRun]) -> Vec<Table> {
+fn all_tables(runs: &[AnalysedRun], ci: &CiOptions) -> Vec<Table> {
     let summaries: Vec<RunSummary> = runs.iter().map(|r| r.summary.clone()).collect();
     let mut out = vec![runs_table(runs)];
     out.extend(tables::metric_tables(&summaries));
+    out.extend(compare::compare_tables(runs, ci));
     out.push(tables::cost_table(&summaries));
     out.push(tables::role_table(&summaries));
     out.push(tables::latency_table(&summaries));
@@ -369,7 +379,9 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         (Some(s), Some(ms)) if ms / 1000 >= s => Some(ms as f64 / 1000.0 - s as f64),
         _ => None,
     };
+    let intervals = (!scored.rows.is_empty()).then(|| scored.intervals(&opts.ci));
     let summary = RunSummary {
+        intervals,
         name: f.name.clone(),
         config: f.manifest.config_name(),
         llm: llm_label(&f.manifest.roles),
@@ -396,6 +408,7 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         files: f,
         summary,
         rows,
+        scored,
         outcomes,
         plots,
         notes,
@@ -433,10 +446,11 @@ pub fn select_plots(
 /// A section of the page and of the Markdown: (HTML id, title, which tables it holds).
 pub(crate) type Section = (&'static str, &'static str, fn(&Table) -> bool);
 
-pub(crate) fn sections() -> [Section; 4] {
+pub(crate) fn sections() -> [Section; 5] {
     [
         ("runs", "Runs", |t| t.id == "runs"),
         ("metrics", "Metrics", |t| t.id.starts_with("metrics-")),
+        ("compare", "Paired comparisons", |t| t.id.starts_with("compare-")),
         ("cost", "Cost and latency", |t| {
             t.id.starts_with("cost") || t.id == "latency"
         }),
@@ -452,6 +466,10 @@ fn markdown(runs: &[AnalysedRun], tables: &[Table]) -> String {
         env!("CARGO_PKG_VERSION")
     );
     for (_, title, pick) in sections() {
+        // Only the comparisons can be empty (a report of runs that share no split).
+        if !tables.iter().any(pick) {
+            continue;
+        }
         s.push_str(&format!("## {title}\n\n"));
         for t in tables.iter().filter(|t| pick(t)) {
             s.push_str(&t.markdown());
@@ -535,6 +553,7 @@ mod tests {
             runs: Vec::new(),
             plots: n,
             plot_episodes: ids,
+            ci: CiOptions::default(),
         };
         assert_eq!(select_plots(&recs, &outcomes, &opts(2, None)), vec![0, 1, 2, 4]);
         assert_eq!(select_plots(&recs, &outcomes, &opts(0, None)), Vec::<usize>::new());

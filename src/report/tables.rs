@@ -258,6 +258,8 @@ pub struct RunSummary {
     pub outcomes: Vec<(String, usize)>,
     /// From the run's start to its last ledger record.
     pub wall_s: Option<f64>,
+    /// Bootstrap intervals of the metrics, from the records (none without records).
+    pub intervals: Option<crate::benchmark::stats::IntervalSet>,
 }
 
 /// The columns of the paper's table for a dataset: (group, [(key, header)]).
@@ -377,9 +379,11 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             }
             let mut notes = Vec::new();
             let mut oracle_notes: BTreeSet<&str> = BTreeSet::new();
+            let mut ci_notes: Vec<String> = Vec::new();
+            let mut ci_level = None;
             let rows = group
                 .iter()
-                .map(|r| {
+                .flat_map(|r| {
                     let perception = match &r.oracle_note {
                         Some(n) => {
                             oracle_notes.insert(n);
@@ -391,9 +395,31 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
                     for (_, cols) in &spec {
                         row.extend(cols.iter().map(|(k, _)| r.metrics.get(*k).map(|v| fixed(*v, 2)).unwrap_or_else(|| "–".into())));
                     }
-                    row
+                    let mut out = vec![row];
+                    // The interval row under the run's row.
+                    if let Some(ci) = r.intervals.as_ref().filter(|c| !c.intervals.is_empty()) {
+                        ci_level.get_or_insert(ci.level);
+                        if let Some(n) = &ci.note {
+                            ci_notes.push(format!("{}: {n}", r.name));
+                        }
+                        let over = match ci.method {
+                            crate::benchmark::stats::Resampling::Scans => format!("bootstrap over {} scans", ci.clusters),
+                            crate::benchmark::stats::Resampling::Episodes => format!("bootstrap over {} episodes", ci.episodes),
+                        };
+                        let mut iv = vec![format!("↳ {} % CI", crate::benchmark::stats::fmt_level(ci.level)), over, String::new(), String::new(), String::new()];
+                        for (_, cols) in &spec {
+                            iv.extend(cols.iter().map(|(k, _)| ci.get(k).map(|i| format!("[{}, {}]", fixed(i.lo, 2), fixed(i.hi, 2))).unwrap_or_else(|| "–".into())));
+                        }
+                        out.push(iv);
+                    }
+                    out
                 })
                 .collect();
+            if let Some(level) = ci_level {
+                let r = group.iter().find_map(|r| r.intervals.as_ref()).map(|c| (c.resamples, c.seed)).unwrap_or_default();
+                notes.push(format!("↳ {} % CI: percentile bootstrap of the records' per-episode metrics ({} resamples, seed {}), resampling whole scans where episodes share scans, else episodes (docs/statistics.md).", crate::benchmark::stats::fmt_level(level), r.0, r.1));
+            }
+            notes.extend(ci_notes);
             for n in oracle_notes {
                 notes.push(format!("{ORACLE_MARK} Objects from {n}: not comparable with the paper's detector-based results."));
             }
@@ -728,6 +754,7 @@ mod tests {
             latency: Vec::new(),
             outcomes: Vec::new(),
             wall_s: None,
+            intervals: None,
         }
     }
 
