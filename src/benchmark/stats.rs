@@ -259,8 +259,8 @@ impl Sample {
         let mut counts = vec![0usize; self.scans.len()];
         for (i, &c) in self.cluster.iter().enumerate() {
             counts[c] += 1;
-            for j in 0..k {
-                sums[c][j] += self.values[i * k + j];
+            for (s, v) in sums[c].iter_mut().zip(&self.values[i * k..(i + 1) * k]) {
+                *s += v;
             }
         }
         (sums, counts)
