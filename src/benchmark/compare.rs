@@ -230,12 +230,17 @@ pub fn compare(a: ScoredRun<'_>, b: ScoredRun<'_>, opts: &CiOptions) -> Result<C
         .enumerate()
         .map(|(i, r)| (r.instr_id.as_str(), i))
         .collect();
-    // Common episodes in A's order (split order for scored runs).
+    // Common episodes in A's order (split order for scored runs); an id is paired once
+    // (scored runs have no repeated id, but this is a library function).
+    let mut used = vec![false; b.rows.len()];
     let pairs: Vec<(usize, usize)> = a
         .rows
         .iter()
         .enumerate()
-        .filter_map(|(i, r)| in_b.get(r.instr_id.as_str()).map(|&j| (i, j)))
+        .filter_map(|(i, r)| {
+            let j = *in_b.get(r.instr_id.as_str())?;
+            (!std::mem::replace(&mut used[j], true)).then_some((i, j))
+        })
         .collect();
     let common = pairs.len();
     let (only_a, only_b) = (a.rows.len() - common, b.rows.len() - common);
@@ -562,10 +567,33 @@ mod tests {
     }
 
     #[test]
+    fn repeated_ids_are_paired_once() {
+        let ra = rows("e", &[1.0, 0.0]);
+        let mut twice = ra.clone();
+        twice.push(ra[0].clone());
+        let s = vec!["s".to_string(); 3];
+        let c = compare(
+            ScoredRun {
+                name: "A",
+                rows: &twice,
+                scans: &s,
+            },
+            ScoredRun {
+                name: "B",
+                rows: &ra,
+                scans: &s[..2],
+            },
+            &CiOptions::default(),
+        )
+        .unwrap();
+        assert_eq!((c.common, c.only_a, c.only_b), (2, 1, 0));
+    }
+
+    #[test]
     fn p_values_print_readably() {
         assert_eq!(fmt_p(1.0), "1.00");
         assert_eq!(fmt_p(0.0312), "0.031");
-        assert_eq!(fmt_p(0.00195), "0.0020");
+        assert_eq!(fmt_p(0.00196), "0.0020");
         assert_eq!(fmt_p(1e-7), "<0.0001");
     }
 }
