@@ -18,6 +18,7 @@ mod pipeline;
 mod rate_limits;
 mod render;
 mod report;
+mod slurm;
 mod stats;
 mod structured;
 mod sweep;
