@@ -416,7 +416,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 println!("{}", m.metrics);
             } else {
                 println!("{} episodes merged into {}", m.episodes, out.display());
-                println!("metrics: {}", m.metrics);
+                print_metrics(&m.metrics);
                 print!("{}", m.ledger.table());
             }
             Ok(ExitCode::SUCCESS)
@@ -826,7 +826,7 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
     } else {
         let t = &s.ledger.total;
         println!("{} episodes in {:.1} s -> {}", s.episodes, s.wall_s, s.out.display());
-        println!("metrics: {}", s.metrics);
+        print_metrics(&s.metrics);
         println!("end reasons: {:?}", s.end_reasons);
         if s.model_restarts > 0 {
             println!("model actors restarted {} time(s)", s.model_restarts);
@@ -921,6 +921,32 @@ fn run_sweep(root: &DataRoot, args: SweepArgs) -> Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// `metrics.json` for people: the values on one line, their intervals (`ci`) on the next.
+fn print_metrics(metrics: &serde_json::Value) {
+    let mut values = metrics.clone();
+    let ci = values.as_object_mut().and_then(|m| m.remove("ci"));
+    println!("metrics: {values}");
+    let Some(ci) = ci.as_ref().and_then(|c| c.as_object()) else {
+        return;
+    };
+    let cells: Vec<String> = ci
+        .iter()
+        .filter_map(|(k, v)| Some(format!("{k} [{:.2}, {:.2}]", v["lo"].as_f64()?, v["hi"].as_f64()?)))
+        .collect();
+    if let Some(first) = ci.values().next() {
+        println!(
+            "{} % intervals (bootstrap over {}, docs/statistics.md): {}",
+            stats::fmt_level(first["level"].as_f64().unwrap_or(0.95)),
+            if first["method"] == "scans" {
+                format!("{} scans", first["clusters"])
+            } else {
+                format!("{} episodes", first["episodes"])
+            },
+            cells.join(", ")
+        );
+    }
 }
 
 /// `--shard I/N`, else the array-job environment of Slurm or Kubernetes.
