@@ -344,7 +344,7 @@ async fn the_rpm_bucket_spaces_requests_after_the_burst() {
     for _ in 0..100 {
         assert!(limiter.acquire(1).await);
     }
-    assert!(t.elapsed() < Duration::from_millis(200), "the burst is immediate");
+    let burst = t.elapsed();
     for _ in 0..50 {
         assert!(limiter.acquire(1).await);
     }
@@ -352,6 +352,12 @@ async fn the_rpm_bucket_spaces_requests_after_the_burst() {
     assert!(
         took >= Duration::from_millis(480),
         "50 requests past the burst need ~0.51 s, took {took:?}"
+    );
+    // A ratio, not a wall-clock bound (the machine may be busy): the 100 of the burst take
+    // far less than the 50 paced after it.
+    assert!(
+        burst * 4 < took - burst,
+        "the burst is immediate: {burst:?} vs {took:?}"
     );
     limiter.close();
 }
@@ -688,7 +694,7 @@ async fn hundreds_of_calls_overlap_through_the_actor() {
 
 #[test]
 fn experiment_files_are_parsed_strictly_and_validated() {
-    use flexvln::llm::ExperimentConfig;
+    use flexvln::run::ExperimentConfig;
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("exp.toml");
     let load = |text: &str| {

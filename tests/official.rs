@@ -5,9 +5,10 @@ use std::process::Command;
 
 use crate::support::{flexvln, python, shared_data, stderr, stdout};
 
+#[ignore = "needs the shared data, python3 with networkx and numpy: run scripts/test.sh"]
 #[test]
 fn flexvln_score_agrees_with_the_reference_scorer() {
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     let py = python(&["networkx", "numpy"]);
     let dir = tempfile::tempdir().unwrap();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/reference/official_metrics.py");

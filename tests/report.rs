@@ -123,7 +123,7 @@ fn picky(body: &Value) -> String {
     if system.contains("navigation guidance can be carried out") && user.contains("next room") {
         return "Feasible: No\nReason: there is no door that way.".into();
     }
-    flexvln::pipeline::scripted::reply(body)
+    flexvln::agents::flexvln::scripted::reply(body)
 }
 
 fn write_config(dir: &Path, url: &str) -> PathBuf {
@@ -161,11 +161,12 @@ fn md_row(md: &str, title: &str, name: &str) -> Vec<String> {
         .collect()
 }
 
+#[ignore = "needs the shared data, the models and Chromium: run scripts/test.sh"]
 #[test]
 fn a_real_run_is_reported_and_the_page_loads_in_headless_chromium_with_its_plots_drawn() {
     // First: a missing browser fails the test with how to install one, data or not.
     let chromium = chromium();
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     let server = MockServer::spawn(MockConfig {
         responder: Responder::from_fn(picky),
         ..Default::default()
@@ -256,7 +257,7 @@ fn a_real_run_is_reported_and_the_page_loads_in_headless_chromium_with_its_plots
         })
         .sum();
     assert_eq!(counted, 6, "every episode has one outcome:\n{outcomes}");
-    let records: Vec<flexvln::pipeline::episode::EpisodeRecord> = std::fs::read_to_string(run.join("episodes.jsonl"))
+    let records: Vec<flexvln::agents::EpisodeRecord> = std::fs::read_to_string(run.join("episodes.jsonl"))
         .unwrap()
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())

@@ -451,7 +451,7 @@ fn tasks(cluster: &Cluster, array: &str) -> BTreeMap<usize, (String, String, u64
 #[test]
 #[ignore = "needs Slurm: run scripts/test.sh"]
 fn slurm_array_shards_merge_into_the_unsharded_run_and_a_cancelled_task_resumes() {
-    let data = shared_data().expect("the Slurm test needs the shared data (../shared/data or FLEXVLN_TEST_SHARED)");
+    let data = shared_data();
     let work = tempfile::Builder::new().prefix("flexvln-slurm-runs").tempdir().unwrap();
     let w = work.path();
     // The shipped experiment, with the response cache off so that every run really calls.

@@ -11,7 +11,7 @@
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
-use crate::support::{flexvln, python, shared_data, stderr, stdout, vp, write_graph};
+use crate::support::{flexvln, ort_ready, python, shared_data, stderr, stdout, vp, write_graph};
 
 /// Two scans of the same little graph (a-b 3 m, b-c 4 m, a-c 5 m, c-d) and an R2R
 /// val_unseen of `per_scan` episodes in each, every one from `a` to `c` along a-b-c.
@@ -536,13 +536,6 @@ fn a_sweep_base_must_name_one_of_its_runs() {
 // ---------------------------------------------------------------------------------------
 // Against numpy and scipy, on real runs.
 
-/// The shared data, or a failure saying how to get it.
-fn shared() -> PathBuf {
-    shared_data().unwrap_or_else(|| {
-        panic!("this test needs the shared annotation data (../shared/data, or FLEXVLN_TEST_SHARED): run scripts/test.sh, or `flexvln data fetch`")
-    })
-}
-
 /// The independent implementations: numpy's bootstrap with its own generator, scipy's
 /// binomial and permutation tests. Reads a run's per-episode metrics (`score
 /// --per-episode`) and its episodes.jsonl (for the scans).
@@ -701,7 +694,8 @@ fn close_interval(what: &str, ours: &Value, theirs: &Value, key: &str, n: usize)
 #[test]
 #[ignore = "needs the shared data, the trained followers (ORT_DYLIB_PATH, models), numpy and scipy: run scripts/test.sh"]
 fn intervals_and_tests_agree_with_numpy_and_scipy_on_real_follower_runs() {
-    let data = shared();
+    let data = shared_data();
+    ort_ready();
     let py = python(&["numpy", "scipy"]);
     let started = std::time::Instant::now();
     let dir = tempfile::tempdir().unwrap();

@@ -30,7 +30,7 @@ use std::collections::BTreeMap;
 use super::metrics::{is_percentage, EpisodeMetrics};
 
 /// Resampling asked for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum CiMethod {
     /// Scans where episodes share scans (2 · scans ≤ episodes, at least 2 scans), else episodes.
@@ -40,6 +40,22 @@ pub enum CiMethod {
     Episodes,
     /// Whole scans with all their episodes (a cluster bootstrap).
     Scans,
+}
+
+impl CiMethod {
+    pub const NAMES: [&'static str; 3] = ["auto", "episodes", "scans"];
+}
+
+impl std::str::FromStr for CiMethod {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(CiMethod::Auto),
+            "episodes" => Ok(CiMethod::Episodes),
+            "scans" => Ok(CiMethod::Scans),
+            _ => Err(format!("`{s}`: expected one of auto, episodes, scans")),
+        }
+    }
 }
 
 /// Resampling done.

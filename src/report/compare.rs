@@ -2,67 +2,21 @@
 //! "Paired comparisons" section and the sweep summary's differences to its base run.
 //!
 //! The directories are read as the report reads them ([`RunFiles::load`]: read-only, a run
-//! in progress is fine) and every record is scored with the scorer `eval` uses; episodes
-//! that a fatal error stopped are not outcomes and are left out of the comparison (and
-//! counted). The statistics are [`crate::benchmark::compare`]'s.
+//! in progress is fine) and compared by [`crate::run::compare`]: every record scored with
+//! the scorer `eval` uses, episodes that a fatal error stopped left out (and counted), the
+//! statistics of [`crate::benchmark::compare`]. (The sweep's differences to its base run
+//! are [`crate::run::compare::differences_to_base`].)
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use super::load::RunFiles;
 use super::tables::{dataset_title, Align, Column, Table};
 use super::{AnalysedRun, ReportError};
 use crate::benchmark::compare::{compare, fmt_p, CompareError, Comparison, ScoredRun};
-use crate::benchmark::metrics::EpisodeMetrics;
-use crate::benchmark::score::{score_entries, ScoreOptions, ScoreReport, ScoringContext};
+use crate::benchmark::score::ScoringContext;
 use crate::benchmark::stats::CiOptions;
 use crate::datadir::DataRoot;
-use crate::pipeline::episode::EpisodeRecord;
-use crate::pipeline::run::submission_entries;
-
-/// Score a run's records (in split order) with the scorer `eval` uses.
-pub fn score_records(
-    ctx: &ScoringContext,
-    records: &[EpisodeRecord],
-    source: &str,
-) -> Result<ScoreReport, ReportError> {
-    let order: HashMap<&str, usize> = ctx
-        .episodes
-        .iter()
-        .enumerate()
-        .map(|(i, e)| (e.instr_id.as_str(), i))
-        .collect();
-    let mut sorted = records.to_vec();
-    sorted.sort_by_key(|r| order.get(r.instr_id.as_str()).copied().unwrap_or(usize::MAX));
-    let entries = submission_entries(&sorted);
-    Ok(score_entries(
-        ctx,
-        &entries,
-        ScoreOptions {
-            expand: false,
-            allow_missing: true,
-        },
-        source,
-    )?)
-}
-
-/// The rows (and their scans) of `scored` whose records a fatal error did not stop, and how
-/// many it did.
-pub fn outcome_rows(scored: &ScoreReport, records: &[EpisodeRecord]) -> (Vec<EpisodeMetrics>, Vec<String>, usize) {
-    let fatal: std::collections::HashSet<&str> = records
-        .iter()
-        .filter(|r| r.end_reason == "fatal")
-        .map(|r| r.instr_id.as_str())
-        .collect();
-    let (rows, scans): (Vec<_>, Vec<_>) = scored
-        .rows
-        .iter()
-        .zip(&scored.scans)
-        .filter(|(r, _)| !fatal.contains(r.instr_id.as_str()))
-        .map(|(r, s)| (r.clone(), s.clone()))
-        .unzip();
-    (rows, scans, fatal.len())
-}
+use crate::run::compare::{compare_records, outcome_rows, RunCompareError};
 
 /// A comparison of two run directories.
 #[derive(Debug, Clone)]
@@ -125,23 +79,16 @@ pub fn compare_loaded(
         }
         .into());
     }
-    let sa = score_records(ctx, &a.records, &a.dir.join("episodes.jsonl").display().to_string())?;
-    let sb = score_records(ctx, &b.records, &b.dir.join("episodes.jsonl").display().to_string())?;
-    let (ra, sca, fa) = outcome_rows(&sa, &a.records);
-    let (rb, scb, fb) = outcome_rows(&sb, &b.records);
-    let comparison = compare(
-        ScoredRun {
-            name: names.0,
-            rows: &ra,
-            scans: &sca,
-        },
-        ScoredRun {
-            name: names.1,
-            rows: &rb,
-            scans: &scb,
-        },
+    let (comparison, (fa, fb)) = compare_records(
+        ctx,
+        (names.0, &a.records, &a.dir.join("episodes.jsonl").display().to_string()),
+        (names.1, &b.records, &b.dir.join("episodes.jsonl").display().to_string()),
         opts,
-    )?;
+    )
+    .map_err(|e| match e {
+        RunCompareError::Compare(e) => ReportError::Compare(e),
+        RunCompareError::Score(e) => ReportError::Score(e),
+    })?;
     let mut notes = Vec::new();
     for (name, f) in [(names.0, a), (names.1, b)] {
         for n in &f.notes {
@@ -284,29 +231,4 @@ pub fn compare_tables(runs: &[AnalysedRun], opts: &CiOptions) -> Vec<Table> {
         });
     }
     out
-}
-
-/// The sweep summary's differences to its base run: fills `vs_base` of every other row of
-/// the sweep in `out` with the comparison's JSON (default intervals), or `{"error": …}` when
-/// the runs cannot be compared (another split, no common episodes, unreadable files).
-pub fn differences_to_base(
-    shared: &mut crate::pipeline::run::SharedData,
-    out: &Path,
-    base: &str,
-    rows: &mut [crate::pipeline::sweep::SummaryRow],
-) {
-    let opts = CiOptions::default();
-    let base_files = RunFiles::load(&out.join(base));
-    for r in rows.iter_mut().filter(|r| r.name != base) {
-        let mut one = || -> Result<serde_json::Value, String> {
-            let a = base_files.as_ref().map_err(|e| format!("base run: {e}"))?;
-            let b = RunFiles::load(&out.join(&r.name)).map_err(|e| e.to_string())?;
-            let ctx = shared
-                .scoring(a.manifest.dataset, &a.manifest.split)
-                .map_err(|e| e.to_string())?;
-            let c = compare_loaded(a, &b, (base, &r.name), &ctx, &opts).map_err(|e| e.to_string())?;
-            Ok(c.to_json())
-        };
-        r.vs_base = Some(one().unwrap_or_else(|e| serde_json::json!({ "error": e })));
-    }
 }
