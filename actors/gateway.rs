@@ -10,9 +10,11 @@
 
 use actix::prelude::*;
 use futures::FutureExt;
+use std::collections::BTreeMap;
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 
+use crate::llm::concurrency::InFlightReport;
 use crate::llm::{ChatReply, ChatRequest, Gateway, LlmError};
 
 /// Builds a gateway; called on the gateway's arbiter at start and after every restart.
@@ -126,6 +128,8 @@ pub struct GatewayStatus {
     pub restarts: u32,
     pub ready: bool,
     pub halted: Option<LlmError>,
+    /// Each model key's in-flight limit (where an adaptive one settled).
+    pub in_flight: BTreeMap<String, InFlightReport>,
 }
 
 impl Handler<Status> for LlmGatewayActor {
@@ -135,7 +139,25 @@ impl Handler<Status> for LlmGatewayActor {
             restarts: self.restarts,
             ready: self.gateway.is_ok(),
             halted: self.gateway.as_ref().ok().and_then(Gateway::halted),
+            in_flight: self.gateway.as_ref().map(Gateway::in_flight).unwrap_or_default(),
         }
+    }
+}
+
+/// Log, once at the end of a run, where each adaptive in-flight limit settled (models with
+/// `rpm`/`tpm` have fixed limits and are not logged).
+pub async fn log_in_flight_limits(gateway: &Addr<LlmGatewayActor>) {
+    let Ok(status) = gateway.send(Status).await else { return };
+    for (model, r) in status.in_flight.iter().filter(|(_, r)| r.adaptive) {
+        tracing::info!(
+            model = %model,
+            limit = r.limit,
+            ceiling = r.ceiling,
+            lowest = r.min,
+            cuts = r.cuts,
+            "LLM in-flight limit settled at {} (no rpm/tpm configured: adapted to 429s)",
+            r.limit
+        );
     }
 }
 

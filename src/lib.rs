@@ -19,6 +19,7 @@
 //! - [`models`]: local models run with ort (the Object Locator's text embeddings).
 //! - [`perception`]: turning MP3D skybox images into the agent's four views.
 //! - [`prompts`]: prompt files, loaded, hashed and filled in.
+//! - [`redact`]: text made safe to store and show (keys masked, control characters escaped).
 //! - [`report`]: `flexvln report`: an HTML page and Markdown of run directories (metric
 //!   tables like the paper's, cost, latency, failure reasons, trajectory plots).
 //! - [`actors`]: the supervised actix actors (pulled in from `actors/`): the LLM gateway,
@@ -38,7 +39,14 @@ pub mod models;
 pub mod perception;
 pub mod pipeline;
 pub mod prompts;
+pub mod redact;
 pub mod report;
 
 #[path = "../actors/mod.rs"]
 pub mod actors;
+
+/// The git revision this binary was built from (`build.rs`: `git rev-parse HEAD`, with
+/// `-dirty` when tracked files differed from it), or `unknown` when it was built outside a
+/// git checkout (a crates.io package). Run manifests record it: it says what code ran, not
+/// what the working tree holds when the run starts.
+pub const GIT_REVISION: &str = env!("FLEXVLN_GIT_REVISION");

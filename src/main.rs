@@ -15,7 +15,7 @@ use flexvln::datadir::DataRoot;
 #[derive(Parser)]
 #[command(
     name = "flexvln",
-    version,
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("FLEXVLN_GIT_REVISION"), ")"),
     about = "Run and evaluate the FlexVLN agent for Vision-and-Language Navigation"
 )]
 struct Cli {
@@ -257,6 +257,15 @@ struct MockArgs {
     /// without a model)
     #[arg(long, conflicts_with = "reply")]
     flexvln: bool,
+    /// Answer this fraction (0 to 1) of requests, drawn at random, with 429 rate_limit_exceeded
+    #[arg(long, default_value_t = 0.0, value_name = "FRACTION")]
+    rate_limit_fraction: f64,
+    /// The Retry-After of those 429s, verbatim (e.g. 0.5, 2, 250ms); default: no Retry-After
+    #[arg(long, value_name = "VALUE", requires = "rate_limit_fraction")]
+    rate_limit_retry_after: Option<String>,
+    /// Seed of the random draws (latency, 429s)
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Args)]
@@ -313,19 +322,39 @@ struct EpisodesArgs {
     out: Option<PathBuf>,
 }
 
+/// Log output goes through this: a key that slipped into a log message (a URL, a provider's
+/// error text) is masked before it reaches stderr. (Control characters in untrusted values
+/// are escaped where they are logged, with [`flexvln::redact::escape_control`].)
+struct MaskedStderr;
+
+impl std::io::Write for MaskedStderr {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        // The formatter writes one whole event per call.
+        let text = String::from_utf8_lossy(buf);
+        std::io::stderr()
+            .lock()
+            .write_all(flexvln::redact::mask_secrets(&text).as_bytes())?;
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,flexvln=info".into()),
         )
-        .with_writer(std::io::stderr)
+        .with_writer(|| MaskedStderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            // Errors quote files, ids and providers: no key, no raw control character.
+            eprintln!("error: {}", flexvln::redact::for_terminal(&format!("{e:#}")));
             ExitCode::FAILURE
         }
     }
@@ -354,7 +383,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     "warning: {} of the {} selected episodes are in no run ({}{more}; all listed in {}): the metrics cover the {} that are",
                     m.missing.len(),
                     m.selected,
-                    shown.join(", "),
+                    flexvln::redact::escape_control(&shown.join(", ")),
                     out.join("manifest.json").display(),
                     m.episodes
                 );
@@ -659,6 +688,8 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
             "queue_p50_ms": report.queue_p50_ms, "queue_p95_ms": report.queue_p95_ms, "queue_p99_ms": report.queue_p99_ms,
             "tokens": report.tokens, "cost_usd": report.cost_usd,
             "rpm_limit": report.rpm_limit, "tpm_limit": report.tpm_limit, "errors": report.errors,
+            "in_flight_limit": report.in_flight.as_ref().map(|l| l.limit),
+            "in_flight": report.in_flight,
         });
         println!("{v}");
     } else {
@@ -697,6 +728,14 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
     if args.flexvln {
         cfg.responder = Responder::from_fn(flexvln::pipeline::scripted::reply);
     }
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.rate_limit_fraction),
+        "--rate-limit-fraction {}: expected a fraction between 0 and 1",
+        args.rate_limit_fraction
+    );
+    cfg.rate_limit_fraction = args.rate_limit_fraction;
+    cfg.rate_limit_retry_after = args.rate_limit_retry_after;
+    cfg.seed = args.seed;
     let server = MockServer::spawn_on(cfg, args.port)?;
     println!("{}", server.base_url());
     std::io::stdout().flush()?;

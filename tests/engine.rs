@@ -64,6 +64,7 @@ fn llm_config(m: ModelConfig) -> LlmConfig {
             max_attempts: 4,
             base_delay_ms: 10,
             max_delay_ms: 100,
+            ..Default::default()
         },
         cache: Default::default(),
         max_usd: None,

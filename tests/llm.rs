@@ -30,6 +30,7 @@ fn config(server: &MockServer, tweak: impl FnOnce(&mut ModelConfig)) -> LlmConfi
             max_attempts: 6,
             base_delay_ms: 1,
             max_delay_ms: 20,
+            ..Default::default()
         },
         cache: Default::default(),
         max_usd: None,

@@ -17,5 +17,7 @@ mod pipeline;
 mod rate_limits;
 mod render;
 mod report;
+mod retries;
+mod secrets;
 mod structured;
 mod sweep;

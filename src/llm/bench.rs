@@ -8,9 +8,10 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
+use super::concurrency::InFlightReport;
 use super::ledger::Ledger;
 use super::request::{ChatRequest, Message};
-use crate::actors::gateway::{Chat, LlmGatewayActor};
+use crate::actors::gateway::{Chat, LlmGatewayActor, Status};
 
 #[derive(Debug, Clone)]
 pub struct BenchOptions {
@@ -46,6 +47,8 @@ pub struct BenchReport {
     pub queue_p99_ms: f64,
     pub tokens: u64,
     pub cost_usd: f64,
+    /// The model's in-flight limit at the end: where an adaptive one (no rpm/tpm) settled.
+    pub in_flight: Option<InFlightReport>,
     /// Failure messages by count.
     pub errors: BTreeMap<String, usize>,
 }
@@ -93,6 +96,10 @@ pub async fn run(gateway: &Addr<LlmGatewayActor>, ledger: &Arc<Ledger>, opts: &B
         .await;
     let wall_s = started.elapsed().as_secs_f64();
     let after = ledger.summary().total;
+    let in_flight = match gateway.send(Status).await {
+        Ok(s) => s.in_flight.get(&opts.model).cloned(),
+        Err(_) => None,
+    };
 
     let mut lat = Vec::new();
     let mut queue = Vec::new();
@@ -109,7 +116,9 @@ pub async fn run(gateway: &Addr<LlmGatewayActor>, ledger: &Arc<Ledger>, opts: &B
             }
             Err(e) => {
                 failed += 1;
-                *errors.entry(e.to_string()).or_insert(0) += 1;
+                *errors
+                    .entry(crate::redact::mask_secrets(&e.to_string()).into_owned())
+                    .or_insert(0) += 1;
             }
         }
     }
@@ -136,6 +145,7 @@ pub async fn run(gateway: &Addr<LlmGatewayActor>, ledger: &Arc<Ledger>, opts: &B
         queue_p99_ms: percentile(&queue, 99.0),
         tokens,
         cost_usd: cost,
+        in_flight,
         errors,
     }
 }
@@ -171,8 +181,11 @@ impl std::fmt::Display for BenchReport {
             "tokens {}, cost ${:.6}, wall {:.2} s",
             self.tokens, self.cost_usd, self.wall_s
         )?;
+        if let Some(l) = &self.in_flight {
+            writeln!(f, "{l}")?;
+        }
         for (e, n) in &self.errors {
-            writeln!(f, "  {n} x {e}")?;
+            writeln!(f, "  {n} x {}", crate::redact::for_terminal(e))?;
         }
         Ok(())
     }

@@ -36,9 +36,10 @@
 //! planner = "planner"
 //!
 //! [llm.retry]
-//! max_attempts = 6
+//! max_attempts = 6                  # attempts of a call that fails with 5xx, timeouts, ...
 //! base_delay_ms = 250
 //! max_delay_ms = 20000
+//! rate_limit_budget_s = 600         # how long a call keeps retrying answers 429
 //!
 //! [llm.cache]
 //! mode = "read-write"               # off | read | read-write
@@ -52,16 +53,24 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+fn mask(s: &str) -> std::borrow::Cow<'_, str> {
+    crate::redact::mask_secrets(s)
+}
+
 /// Where OpenAI lives when nothing else says.
 pub const OPENAI_BASE_URL: &str = "https://api.openai.com/v1";
 
+/// An error in an experiment file. Its message never echoes a value that looks like a key
+/// (a TOML parse error quotes the offending line, which may be `api_key = "sk-…"`): every
+/// variant is masked here, the one place config errors are formatted
+/// ([`crate::redact::mask_secrets`]).
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{path}: cannot read: {message}")]
+    #[error("{path}: cannot read: {}", mask(.message))]
     Io { path: PathBuf, message: String },
-    #[error("{path}: {message}")]
+    #[error("{path}: {}", mask(.message))]
     Parse { path: PathBuf, message: String },
-    #[error("{path}: field `{field}`: expected {expected}")]
+    #[error("{path}: field `{field}`: expected {}", mask(.expected))]
     Field {
         path: PathBuf,
         field: String,
@@ -218,16 +227,10 @@ impl LimiterConfig {
     }
 }
 
-/// A URL with any password replaced by `***` (for logs and errors).
+/// A URL with any password (and key-ish query value) replaced by `***`, for logs and errors
+/// (see [`crate::redact::mask_url`]).
 pub fn redact_url(url: &str) -> String {
-    match reqwest::Url::parse(url) {
-        Ok(mut u) if u.password().is_some() => {
-            let _ = u.set_password(Some("***"));
-            u.to_string()
-        }
-        Ok(u) => u.to_string(),
-        Err(_) => "<unparseable URL>".into(),
-    }
+    crate::redact::mask_url(url)
 }
 
 /// Who answers at a model's `base_url`. All speak OpenAI's chat-completions API; the
@@ -323,8 +326,16 @@ impl ModelConfig {
             serde_json::json!({"model": self.model, "provider": self.provider.name(), "spawn": true,
                 "model_path": self.model_path.as_ref().map(|p| p.display().to_string())})
         } else {
-            serde_json::json!({"model": self.model, "base_url": self.resolved_base_url()})
+            serde_json::json!({"model": self.model, "base_url": crate::redact::mask_url(&self.resolved_base_url())})
         }
+    }
+
+    /// This model as it may be stored or shown: a key inside `base_url` (userinfo or query)
+    /// masked.
+    pub fn redacted(&self) -> ModelConfig {
+        let mut m = self.clone();
+        m.base_url = m.base_url.as_deref().map(crate::redact::mask_url);
+        m
     }
 
     /// Cost in dollars of a call with this usage.
@@ -337,6 +348,10 @@ impl ModelConfig {
     }
 }
 
+/// How calls are retried. Two budgets: answers 429 `rate_limit_exceeded` ("later") are
+/// retried for up to `rate_limit_budget_s` seconds per call, counted from the call's first
+/// 429, and do not count against `max_attempts`; every other retryable failure (5xx,
+/// timeouts, connection errors, truncated or malformed bodies) does, up to `max_attempts`.
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RetryConfig {
@@ -346,6 +361,9 @@ pub struct RetryConfig {
     pub base_delay_ms: u64,
     #[serde(default = "default_max_delay")]
     pub max_delay_ms: u64,
+    /// How long one call keeps retrying answers 429, from its first 429 (default 600 s).
+    #[serde(default = "default_rate_limit_budget")]
+    pub rate_limit_budget_s: f64,
 }
 
 fn default_attempts() -> u32 {
@@ -357,6 +375,11 @@ fn default_base_delay() -> u64 {
 fn default_max_delay() -> u64 {
     20_000
 }
+/// Ten minutes: providers' per-minute windows reset several times over, and an unattended
+/// run rides out a busy spell instead of failing its episodes.
+fn default_rate_limit_budget() -> f64 {
+    600.0
+}
 
 impl Default for RetryConfig {
     fn default() -> Self {
@@ -364,6 +387,7 @@ impl Default for RetryConfig {
             max_attempts: default_attempts(),
             base_delay_ms: default_base_delay(),
             max_delay_ms: default_max_delay(),
+            rate_limit_budget_s: default_rate_limit_budget(),
         }
     }
 }
@@ -568,6 +592,16 @@ impl ExperimentConfig {
 }
 
 impl LlmConfig {
+    /// This section as it may be stored (a run's manifest) or shown: keys inside base URLs
+    /// masked. Not for making calls.
+    pub fn redacted(&self) -> LlmConfig {
+        let mut c = self.clone();
+        for m in c.models.values_mut() {
+            *m = m.redacted();
+        }
+        c
+    }
+
     /// Check every value; `path` names the file in errors.
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let bad = |field: String, expected: &str| ConfigError::Field {
@@ -583,7 +617,10 @@ impl LlmConfig {
             if let Some(url) = &m.base_url {
                 let ok = reqwest::Url::parse(url).is_ok_and(|u| matches!(u.scheme(), "http" | "https"));
                 if !ok {
-                    return Err(bad(f("base_url"), &format!("an http(s) URL, found `{url}`")));
+                    return Err(bad(
+                        f("base_url"),
+                        &format!("an http(s) URL, found `{}`", crate::redact::mask_url(url)),
+                    ));
                 }
             }
             if let Some(k) = &m.api_key_env {
@@ -726,6 +763,13 @@ impl LlmConfig {
         }
         if self.retry.base_delay_ms > self.retry.max_delay_ms {
             return Err(bad("llm.retry.base_delay_ms".into(), "at most llm.retry.max_delay_ms"));
+        }
+        let budget = self.retry.rate_limit_budget_s;
+        if !(budget >= 0.0 && budget.is_finite()) {
+            return Err(bad(
+                "llm.retry.rate_limit_budget_s".into(),
+                "a non-negative number of seconds (how long one call keeps retrying answers 429)",
+            ));
         }
         if let Some(v) = self.max_usd {
             if !(v >= 0.0 && v.is_finite()) {

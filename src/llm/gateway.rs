@@ -7,14 +7,25 @@
 //!
 //! | answer                                          | action                         |
 //! |-------------------------------------------------|--------------------------------|
-//! | 429 `rate_limit_exceeded`                       | pause the model for `Retry-After`, retry |
+//! | 429 `rate_limit_exceeded`                       | later, not never: retry until `retry.rate_limit_budget_s` |
 //! | 429 `insufficient_quota`, 401, 403, unknown model | fatal: the gateway halts, every call fails with one message |
 //! | other 4xx                                       | this call fails, no retry      |
-//! | 5xx, timeout, connection error, truncated or malformed body | retry with backoff |
+//! | 5xx, timeout, connection error, truncated or malformed body | retry with backoff, up to `retry.max_attempts` |
 //!
-//! Retries back off exponentially with full jitter (`base · 2^k`, capped, uniformly
-//! scaled), up to `retry.max_attempts` attempts. `x-ratelimit-remaining-*` /
-//! `x-ratelimit-reset-*` headers resync the model's buckets on every answer.
+//! Two retry budgets. A 429 `rate_limit_exceeded` says "later": the call waits as the
+//! provider asks (`Retry-After` / `retry-after-ms`, else the reset of an exhausted
+//! `x-ratelimit-*` bucket; both pause the whole model) or, told nothing, backs off with
+//! jitter (`base · 2^k` capped at `max_delay_ms`, uniformly in its upper half, so it never
+//! hammers), and tries again for up to `retry.rate_limit_budget_s` seconds from its first 429
+//! (default 600 s). 429s do not count against `max_attempts`. Every other retryable failure
+//! counts: it backs off exponentially with full jitter (`base · 2^k`, capped, uniformly
+//! scaled) up to `retry.max_attempts` attempts. The ledger counts every attempt and every
+//! 429 of a call. `x-ratelimit-remaining-*` / `x-ratelimit-reset-*` headers resync the
+//! model's buckets on every answer.
+//!
+//! A model without `rpm`/`tpm` adapts its in-flight limit to the 429s it gets (cut on 429,
+//! grow back on success; see [`super::concurrency`]); [`Gateway::in_flight`] reports where it
+//! settled.
 //!
 //! Identical calls in flight at once are made once: the cache lets one of them through and
 //! the others wait for its entry (read-write mode; see [`ResponseCache::lookup`]).
@@ -43,9 +54,9 @@ use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use tokio::sync::Semaphore;
 
 use super::cache::{self, CacheEntry, ResponseCache};
+use super::concurrency::{InFlightLimit, InFlightReport};
 use super::config::{LimiterBackend, LlmConfig, ModelConfig, Provider, RetryConfig};
 use super::engine::{Engines, LocalEngine};
 use super::ledger::{CallRecord, Ledger};
@@ -111,7 +122,7 @@ struct ModelRuntime {
     engine: Option<Arc<LocalEngine>>,
     api_key: Option<ApiKey>,
     limiter: Limiter,
-    in_flight: Semaphore,
+    in_flight: InFlightLimit,
 }
 
 /// Options that come from the run rather than the config file.
@@ -175,6 +186,7 @@ impl Drop for Inner {
     fn drop(&mut self) {
         for m in self.models.values() {
             m.limiter.close();
+            m.in_flight.close();
         }
     }
 }
@@ -228,7 +240,7 @@ impl Gateway {
                     )))
                 }
             };
-            let url = format!("{}/chat/completions", cfg.resolved_base_url());
+            let url = chat_url(&cfg.resolved_base_url());
             let limiter = match limiters.get(&(url.clone(), cfg.model.clone())) {
                 Some(l) => l.clone(),
                 None => {
@@ -257,7 +269,13 @@ impl Gateway {
                     url,
                     api_key,
                     limiter,
-                    in_flight: Semaphore::new(cfg.max_in_flight),
+                    // Without rpm/tpm the gateway cannot pace calls itself: it learns the
+                    // provider's concurrency from its 429s instead.
+                    in_flight: if cfg.rpm.is_none() && cfg.tpm.is_none() {
+                        InFlightLimit::adaptive(cfg.max_in_flight)
+                    } else {
+                        InFlightLimit::fixed(cfg.max_in_flight)
+                    },
                     cfg: cfg.clone(),
                 },
             );
@@ -297,6 +315,16 @@ impl Gateway {
     /// The limiter of a model key (tests and reports).
     pub fn limiter(&self, key: &str) -> Option<&Limiter> {
         self.inner.models.get(key).map(|m| &m.limiter)
+    }
+
+    /// Each model key's in-flight limit: adaptive or fixed, where it is now (settled), its
+    /// lowest, its cuts.
+    pub fn in_flight(&self) -> BTreeMap<String, InFlightReport> {
+        self.inner
+            .models
+            .iter()
+            .map(|(k, m)| (k.clone(), m.in_flight.report()))
+            .collect()
     }
 
     /// The fatal error that halted the gateway, if any.
@@ -365,14 +393,20 @@ impl Gateway {
         // 3. Concurrency, then FIFO rate-limit admission for every attempt.
         let mut queue_wait = Duration::ZERO;
         let permit_wait = Instant::now();
-        let _permit = m.in_flight.acquire().await.map_err(|_| LlmError::Unavailable)?;
+        let mut slot = m.in_flight.acquire().await.ok_or(LlmError::Unavailable)?;
         let _counted = InFlight::enter(inner.in_flight.as_deref());
         queue_wait += permit_wait.elapsed();
         let body = request_body(&req, &m.cfg, temperature, max_tokens);
         let charge = tokens::estimate_prompt(&m.cfg, &req.messages) + u64::from(max_tokens);
-        let mut last_err = (None, String::new());
+        let retry = &inner.retry;
+        // Every HTTP attempt (the ledger's `attempts`), and those that count against
+        // `max_attempts` (all but the 429s).
         let mut attempts = 0;
-        while attempts < inner.retry.max_attempts {
+        let mut counted = 0;
+        // When this call's first 429 came (tokio's clock: it follows a paused test clock).
+        let mut first_429: Option<tokio::time::Instant> = None;
+        // Ends with the last failure once `max_attempts` counted attempts failed.
+        let (status, message) = loop {
             attempts += 1;
             let t = Instant::now();
             match m.limiter.acquire(charge).await {
@@ -385,10 +419,12 @@ impl Gateway {
             queue_wait += t.elapsed();
             let call_started = Instant::now();
             let generation = m.engine.as_ref().map(|e| e.status().generation);
+            m.in_flight.sending(&mut slot);
             let outcome = self.attempt(m, &body).await;
             let latency = call_started.elapsed();
             match outcome {
                 Attempt::Ok { content, usage, status } => {
+                    m.in_flight.succeeded(&slot);
                     let usage = usage.unwrap_or_else(|| Usage {
                         prompt_tokens: charge - u64::from(max_tokens),
                         completion_tokens: tokens::count_text(tokens::resolve(m.cfg.tokenizer, &m.cfg.model), &content),
@@ -430,10 +466,42 @@ impl Gateway {
                     status,
                     message,
                     retry_after,
-                    rate_limited,
+                    rate_limited: true,
+                } => {
+                    // Later, not never: retried within the time budget, not counted.
+                    m.limiter.settle(charge, 0);
+                    m.in_flight.rate_limited(&slot);
+                    record.rate_limited += 1;
+                    let now = tokio::time::Instant::now();
+                    let since = *first_429.get_or_insert(now);
+                    let budget = Duration::from_secs_f64(retry.rate_limit_budget_s);
+                    let wait = retry_after.unwrap_or_else(|| rate_limit_backoff(retry, record.rate_limited));
+                    tracing::debug!(model = %m.key, attempt = attempts, rate_limited = record.rate_limited, ?wait, "rate limited: {message}");
+                    if now.duration_since(since) + wait > budget {
+                        let message = format!(
+                            "still rate limited (HTTP 429) after {:.0} s, {} answer(s) 429, and the next try would pass the budget of llm.retry.rate_limit_budget_s = {} s: {message}",
+                            now.duration_since(since).as_secs_f64(),
+                            record.rate_limited,
+                            retry.rate_limit_budget_s
+                        );
+                        return Err(self.fail(record, attempts, queue_wait, status, message, false));
+                    }
+                    match retry_after {
+                        // The provider said when: every call of the model waits (re-queued
+                        // behind the pause).
+                        Some(d) => m.limiter.pause_until(now + d),
+                        // It did not: this call backs off alone, with jitter.
+                        None => tokio::time::sleep(wait).await,
+                    }
+                }
+                Attempt::Retry {
+                    status,
+                    message,
+                    retry_after,
+                    rate_limited: false,
                 } => {
                     m.limiter.settle(charge, 0);
-                    record.rate_limited += u32::from(rate_limited);
+                    counted += 1;
                     tracing::debug!(model = %m.key, attempt = attempts, ?status, "retrying: {message}");
                     // A local engine that crashed is being restarted: wait for it, then retry
                     // at once; one that was given up ends the run.
@@ -450,18 +518,19 @@ impl Gateway {
                             ));
                         }
                         if e.status().generation > g {
-                            last_err = (status, message);
+                            if counted >= retry.max_attempts {
+                                break (status, message);
+                            }
                             continue;
                         }
                     }
-                    last_err = (status, message);
+                    if counted >= retry.max_attempts {
+                        break (status, message);
+                    }
                     match retry_after {
                         // The pause holds every call of the model; this one re-queues behind it.
-                        Some(d) => m.limiter.pause_until(Instant::now() + d),
-                        None if attempts < inner.retry.max_attempts => {
-                            tokio::time::sleep(backoff(&inner.retry, attempts)).await
-                        }
-                        None => {}
+                        Some(d) => m.limiter.pause_until(tokio::time::Instant::now() + d),
+                        None => tokio::time::sleep(backoff(retry, counted)).await,
                     }
                 }
                 Attempt::Fail { status, message } => {
@@ -473,8 +542,8 @@ impl Gateway {
                     return Err(self.fail(record, attempts, queue_wait, status, message, true));
                 }
             }
-        }
-        let (status, message) = last_err;
+        };
+        drop(slot);
         Err(self.fail(record, attempts, queue_wait, status, message, false))
     }
 
@@ -498,7 +567,7 @@ impl Gateway {
             let err = LlmError::Fatal { model, status, message };
             let mut halted = self.inner.halted.lock().unwrap_or_else(|p| p.into_inner());
             if halted.is_none() {
-                tracing::error!("{err}");
+                tracing::error!("{}", crate::redact::for_terminal(&err.to_string()));
                 *halted = Some(err.clone());
             }
             halted.clone().unwrap_or(err)
@@ -531,7 +600,7 @@ impl Gateway {
         self.ledger.record(record);
         let mut halted = self.inner.halted.lock().unwrap_or_else(|p| p.into_inner());
         if halted.is_none() {
-            tracing::error!("{err}");
+            tracing::error!("{}", crate::redact::for_terminal(&err.to_string()));
             *halted = Some(err.clone());
         }
         halted.clone().unwrap_or(err)
@@ -550,6 +619,7 @@ impl Gateway {
         let resp = match rb.send().await {
             Ok(r) => r,
             Err(e) => {
+                let e = redact_error(e);
                 let what = if e.is_timeout() {
                     "timed out"
                 } else if e.is_connect() {
@@ -571,6 +641,7 @@ impl Gateway {
         let bytes = match resp.bytes().await {
             Ok(b) => b,
             Err(e) => {
+                let e = redact_error(e);
                 let what = if e.is_timeout() {
                     "timed out reading the reply"
                 } else {
@@ -643,7 +714,8 @@ fn classify(status: u16, headers: &reqwest::header::HeaderMap, bytes: &[u8]) -> 
         .and_then(|v| v["error"]["message"].as_str().or_else(|| v["error"].as_str()))
         .map(str::to_string)
         .unwrap_or_else(|| String::from_utf8_lossy(&bytes[..bytes.len().min(200)]).into_owned());
-    let describe = |what: &str| format!("HTTP {status} {what}: {err_msg}");
+    // The provider's words are quoted, but never a key they might echo.
+    let describe = |what: &str| crate::redact::mask_secrets(&format!("HTTP {status} {what}: {err_msg}")).into_owned();
     match status {
         200..=299 => match json {
             None => Attempt::Retry {
@@ -673,7 +745,7 @@ fn classify(status: u16, headers: &reqwest::header::HeaderMap, bytes: &[u8]) -> 
         429 => Attempt::Retry {
             status: Some(status),
             message: describe("rate limited"),
-            retry_after: retry_after(headers),
+            retry_after: retry_after(headers).or_else(|| exhausted_reset(headers)),
             rate_limited: true,
         },
         401 => Attempt::Fatal {
@@ -730,6 +802,18 @@ fn retry_after(h: &reqwest::header::HeaderMap) -> Option<Duration> {
         .and_then(|v| v.parse::<f64>().ok())
         .map(|ms| Duration::from_secs_f64(ms.max(0.0) / 1000.0))
         .or_else(|| header(h, "retry-after").and_then(parse_duration))
+}
+
+/// When a 429 carries no `Retry-After`: the reset of the `x-ratelimit-*` bucket that says
+/// nothing remains (the later of the two if both), if any.
+fn exhausted_reset(h: &reqwest::header::HeaderMap) -> Option<Duration> {
+    let num = |n: &str| header(h, n).and_then(|v| v.parse::<u64>().ok());
+    let dur = |n: &str| header(h, n).and_then(parse_duration);
+    ["requests", "tokens"]
+        .into_iter()
+        .filter(|k| num(&format!("x-ratelimit-remaining-{k}")) == Some(0))
+        .filter_map(|k| dur(&format!("x-ratelimit-reset-{k}")))
+        .max()
 }
 
 fn resync(limiter: &Limiter, h: &reqwest::header::HeaderMap) {
@@ -798,8 +882,40 @@ pub fn parse_duration(s: &str) -> Option<Duration> {
 
 /// Full-jitter backoff before attempt `attempt + 1`.
 pub fn backoff(retry: &RetryConfig, attempt: u32) -> Duration {
-    let cap = (retry.base_delay_ms as f64 * 2f64.powi(attempt.saturating_sub(1) as i32)).min(retry.max_delay_ms as f64);
+    let cap = (retry.base_delay_ms as f64 * 2f64.powi(attempt.saturating_sub(1).min(62) as i32))
+        .min(retry.max_delay_ms as f64);
     Duration::from_secs_f64(rand::thread_rng().gen_range(0.0..=cap.max(0.0)) / 1000.0)
+}
+
+/// The wait after the `n`-th 429 of a call that came without `Retry-After`: exponential
+/// (`base · 2^(n-1)`, capped at `max_delay_ms`), uniformly in the upper half of that, so
+/// calls spread out but none comes straight back ("equal jitter").
+pub fn rate_limit_backoff(retry: &RetryConfig, n: u32) -> Duration {
+    let cap = (retry.base_delay_ms as f64 * 2f64.powi(n.saturating_sub(1).min(62) as i32))
+        .min(retry.max_delay_ms as f64)
+        .max(0.0);
+    Duration::from_secs_f64(rand::thread_rng().gen_range(cap / 2.0..=cap) / 1000.0)
+}
+
+/// `{base}/chat/completions`, keeping a query string of the base at the end
+/// (`https://h/v1?api-version=1` -> `https://h/v1/chat/completions?api-version=1`).
+fn chat_url(base: &str) -> String {
+    match base.split_once('?') {
+        Some((path, query)) => format!("{}/chat/completions?{query}", path.trim_end_matches('/')),
+        None => format!("{}/chat/completions", base.trim_end_matches('/')),
+    }
+}
+
+/// A reqwest error whose URL (it prints it) has its secrets masked.
+fn redact_error(mut e: reqwest::Error) -> reqwest::Error {
+    if let Some(u) = e.url_mut() {
+        let masked = crate::redact::mask_url(u.as_str());
+        match reqwest::Url::parse(&masked) {
+            Ok(m) => *u = m,
+            Err(_) => return e.without_url(),
+        }
+    }
+    e
 }
 
 /// An error with its causes, joined by `: ` (reqwest's own message omits them: "error

@@ -20,8 +20,10 @@ pub mod redis;
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tokio::sync::{oneshot, Notify};
+// tokio's clock, so that pauses follow a paused test clock as the dispatcher's sleeps do.
+use tokio::time::Instant;
 
 #[derive(Debug)]
 struct Bucket {
@@ -337,7 +339,7 @@ impl Limiter {
     pub fn pause_until(&self, until: Instant) {
         match self {
             Limiter::Local(l) => l.pause_until(until),
-            Limiter::Redis(r) => r.pause_until(until),
+            Limiter::Redis(r) => r.pause_until(until.into_std()),
         }
     }
 

@@ -4,6 +4,7 @@
 //! - [`request`]: [`ChatRequest`] / [`ChatReply`], messages with text and image parts.
 //! - [`tokens`]: token estimates (tiktoken for OpenAI models, a documented estimate else).
 //! - [`limiter`]: per-model FIFO requests/tokens-per-minute buckets.
+//! - [`concurrency`]: per-model in-flight limits, adaptive (AIMD on 429s) without rpm/tpm.
 //! - [`cache`]: the content-addressed on-disk response cache.
 //! - [`ledger`]: the per-call cost and latency ledger and its summaries.
 //! - [`gateway`]: [`Gateway`], which puts them together with retries and error classes.
@@ -15,6 +16,7 @@
 
 pub mod bench;
 pub mod cache;
+pub mod concurrency;
 pub mod config;
 pub mod engine;
 pub mod gateway;

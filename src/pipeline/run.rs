@@ -317,17 +317,6 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
     std::fs::rename(&tmp, path).map_err(|e| io(path, e))
 }
 
-pub(crate) fn git_revision() -> Option<String> {
-    let out = std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .ok()?;
-    out.status
-        .success()
-        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
-}
-
 /// Hold `<dir>/.lock` exclusively for as long as the returned file lives (the OS drops it
 /// when the process dies, SIGKILL included).
 pub(crate) fn lock_dir(dir: &Path, what: &str) -> Result<std::fs::File, EvalError> {
@@ -586,13 +575,16 @@ pub fn prepare(
     check_limiters(&config.llm)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
     let lock = lock_dir(&opts.out, "run")?;
+    // Keys inside base URLs never reach the run directory.
+    let mut shown_config = config.clone();
+    shown_config.llm = config.llm.redacted();
     let mut manifest = json!({
         "config_file": opts.config.display().to_string(),
         "config_sha256": hex::encode(Sha256::digest(&config_text)),
-        "config": config,
+        "config": shown_config,
         "prompts": prompts.hashes(),
         "models": config.llm.models.iter().map(|(k, m)| (k.clone(), m.describe())).collect::<serde_json::Map<_, _>>(),
-        "git_revision": git_revision(),
+        "git_revision": crate::GIT_REVISION,
         "dataset": kind.name(),
         "split": config.run.split,
         "episodes": episodes.iter().map(|e| e.instr_id.clone()).collect::<Vec<_>>(),

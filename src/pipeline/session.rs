@@ -235,10 +235,14 @@ impl Session {
                 l.remaining -= 1;
                 if let Some(r) = r {
                     match r {
-                        Err(id) => tracing::error!(episode = %id, "episode actor ended without a record"),
+                        Err(id) => tracing::error!(
+                            episode = %crate::redact::escape_control(&id),
+                            "episode actor ended without a record"
+                        ),
                         Ok(mut rec) => {
                             if rec.end_reason == "fatal" && !l.halted.swap(true, Ordering::SeqCst) {
-                                let why = rec.error.as_deref().unwrap_or("fatal error");
+                                // Provider text and ids: escaped before they reach the terminal.
+                                let why = crate::redact::for_terminal(rec.error.as_deref().unwrap_or("fatal error"));
                                 // A halted gateway or the session's budget concern every run.
                                 let gateway_halted =
                                     l.front.send(Status).await.map(|s| s.halted.is_some()).unwrap_or(false);
@@ -271,7 +275,12 @@ impl Session {
                                 0.0
                             };
                             let name = if many {
-                                format!("{} | ", l.run.as_ref().map(|r| r.name.as_str()).unwrap_or(""))
+                                format!(
+                                    "{} | ",
+                                    crate::redact::escape_control(
+                                        l.run.as_ref().map(|r| r.name.as_str()).unwrap_or("")
+                                    )
+                                )
                             } else {
                                 String::new()
                             };
@@ -304,6 +313,10 @@ impl Session {
                 }
             }
             drop(stream);
+            // Where each adaptive in-flight limit settled (all runs share the gateway).
+            if let Some(l) = live.first() {
+                crate::actors::gateway::log_in_flight_limits(&l.front).await;
+            }
             arbiter.stop();
             Ok(live
                 .into_iter()

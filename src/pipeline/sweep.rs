@@ -846,7 +846,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
         "sweep_sha256": sweep.sha256,
         "selection": selection,
         "runs": runs_json,
-        "git_revision": crate::pipeline::run::git_revision(),
+        "git_revision": crate::GIT_REVISION,
         "started_unix_s": now_s(),
     });
     let manifest_path = opts.out.join("sweep.json");

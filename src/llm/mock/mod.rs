@@ -20,8 +20,9 @@
 //! first. A *success* behaviour (`Ok`, `Content`, `WrongUsage`) then goes through the checks
 //! a real server makes, in this order: a body that is not JSON or lacks `model`/`messages` →
 //! 400; a model outside [`MockConfig::known_models`] → 404; over the server-side
-//! `rpm`/`tpm` limits → 429 with `retry-after`; then [`MockConfig::latency`] is slept and the
-//! reply sent. Failure behaviours are carried out as they are, without those checks (and
+//! `rpm`/`tpm` limits → 429 with `retry-after`; a random [`MockConfig::rate_limit_fraction`]
+//! of them → 429 (with [`MockConfig::rate_limit_retry_after`], or without the header); then
+//! [`MockConfig::latency`] is slept and the reply sent. Failure behaviours are carried out as they are, without those checks (and
 //! without consuming rate-limit budget).
 //!
 //! The server never logs request headers (the `authorization` value only ends up in
@@ -172,8 +173,13 @@ pub struct MockConfig {
     /// `GET /v1/models` lists.
     pub known_models: Option<Vec<String>>,
     pub responder: Responder,
-    /// Seeds the latency rng.
+    /// Seeds the latency rng (and the draws of `rate_limit_fraction`).
     pub seed: u64,
+    /// Answer this fraction (0..=1) of success requests 429 `rate_limit_exceeded`, drawn at
+    /// random: a provider that is busy for reasons of its own.
+    pub rate_limit_fraction: f64,
+    /// The `retry-after` value of those 429s, verbatim; `None`: no `retry-after` header.
+    pub rate_limit_retry_after: Option<String>,
 }
 
 /// One chat request as received.
@@ -321,6 +327,19 @@ impl MockServer {
         st.tpm = tpm;
     }
 
+    /// Change the random 429s at run time: `fraction` of success requests answered 429, with
+    /// `retry-after: <retry_after>` or without the header.
+    pub fn set_rate_limit_fraction(&self, fraction: f64, retry_after: Option<String>) {
+        let mut st = self.shared.state();
+        st.rate_limit_fraction = fraction;
+        st.rate_limit_retry_after = retry_after;
+    }
+
+    /// How many chat requests the random 429s answered (since the start).
+    pub fn random_429s(&self) -> u64 {
+        self.shared.random_429s.load(Ordering::SeqCst)
+    }
+
     /// Change the length of the sliding rate-limit window (default 60 s), e.g. to test
     /// recovery without waiting a minute.
     pub fn set_rate_window(&self, window: Duration) {
@@ -356,6 +375,7 @@ pub(crate) struct Shared {
     in_flight: AtomicUsize,
     max_in_flight: AtomicUsize,
     next_id: AtomicU64,
+    random_429s: AtomicU64,
 }
 
 pub(crate) struct State {
@@ -369,6 +389,8 @@ pub(crate) struct State {
     window: VecDeque<(Instant, u64)>,
     window_tokens: u64,
     rng: StdRng,
+    rate_limit_fraction: f64,
+    rate_limit_retry_after: Option<String>,
 }
 
 /// Why a request was refused by the server-side limits.
@@ -407,11 +429,26 @@ impl Shared {
                 window: VecDeque::new(),
                 window_tokens: 0,
                 rng: StdRng::seed_from_u64(c.seed),
+                rate_limit_fraction: c.rate_limit_fraction,
+                rate_limit_retry_after: c.rate_limit_retry_after,
             }),
             in_flight: AtomicUsize::new(0),
             max_in_flight: AtomicUsize::new(0),
             next_id: AtomicU64::new(1),
+            random_429s: AtomicU64::new(0),
         }
+    }
+
+    /// Whether this request draws a random 429, and its `retry-after` if so.
+    pub(crate) fn draw_random_429(&self) -> Option<Option<String>> {
+        use rand::Rng;
+        let mut st = self.state();
+        let f = st.rate_limit_fraction;
+        if f <= 0.0 || st.rng.gen::<f64>() >= f {
+            return None;
+        }
+        self.random_429s.fetch_add(1, Ordering::SeqCst);
+        Some(st.rate_limit_retry_after.clone())
     }
 
     pub(crate) fn state(&self) -> MutexGuard<'_, State> {

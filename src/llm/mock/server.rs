@@ -464,17 +464,7 @@ async fn chat(shared: &Shared, req: HttpRequest) -> Outcome {
             headers,
             body: body.into_bytes(),
         }),
-        Behaviour::RateLimited { retry_after } => {
-            let msg = format!(
-                "Rate limit reached for {} in organization org-mock on requests per min (RPM). Please try again later.",
-                model_of(&body)
-            );
-            let mut r = Response::json(429, &error_json(&msg, "requests", Some("rate_limit_exceeded")));
-            if let Some(v) = retry_after {
-                r = r.with_header("retry-after", v);
-            }
-            Outcome::Reply(r)
-        }
+        Behaviour::RateLimited { retry_after } => rate_limited(model_of(&body), retry_after),
         Behaviour::InsufficientQuota => error_reply(
             429,
             "You exceeded your current quota, please check your plan and billing details.",
@@ -527,6 +517,18 @@ async fn chat(shared: &Shared, req: HttpRequest) -> Outcome {
     }
 }
 
+/// 429 `rate_limit_exceeded`, with `retry-after: <value>` verbatim if Some.
+fn rate_limited(model: &str, retry_after: Option<String>) -> Outcome {
+    let msg = format!(
+        "Rate limit reached for {model} in organization org-mock on requests per min (RPM). Please try again later."
+    );
+    let mut r = Response::json(429, &error_json(&msg, "requests", Some("rate_limit_exceeded")));
+    if let Some(v) = retry_after {
+        r = r.with_header("retry-after", v);
+    }
+    Outcome::Reply(r)
+}
+
 fn unknown_model(model: &str) -> Outcome {
     error_reply(
         404,
@@ -569,6 +571,9 @@ async fn success(shared: &Shared, body: &Value, b: Behaviour) -> Outcome {
     let cost = p + max_tokens.unwrap_or(c);
     if let Err(hit) = shared.admit(cost, Instant::now()) {
         return limit_reply(model, &hit);
+    }
+    if let Some(retry_after) = shared.draw_random_429() {
+        return rate_limited(model, retry_after);
     }
     let latency = shared.sample_latency();
     if !latency.is_zero() {
