@@ -479,7 +479,7 @@ impl Gateway {
                     tracing::debug!(model = %m.key, attempt = attempts, rate_limited = record.rate_limited, ?wait, "rate limited: {message}");
                     if now.duration_since(since) + wait > budget {
                         let message = format!(
-                            "still rate limited (HTTP 429) after {:.0} s, {} answer(s) 429, and the next try would pass the budget of llm.retry.rate_limit_budget_s = {} s: {message}",
+                            "still rate limited (HTTP 429) after {:.1} s, {} answer(s) 429, and the next try would pass the budget of llm.retry.rate_limit_budget_s = {} s: {message}",
                             now.duration_since(since).as_secs_f64(),
                             record.rate_limited,
                             retry.rate_limit_budget_s
