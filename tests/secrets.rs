@@ -1,7 +1,8 @@
 //! Provenance and secrets, through the real `flexvln` binary: a key planted in a `base_url`
 //! (userinfo and query) or in a broken experiment file never reaches the manifest, a file of
 //! the run, stdout or stderr; the manifest's git revision is the build's; control characters
-//! in ids are printed escaped.
+//! in ids are printed escaped. The tests that run `eval` need the shared data and are
+//! `#[ignore]`d (scripts/test.sh runs them).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -13,12 +14,6 @@ use crate::support::{shared_data, stderr, stdout};
 const USERINFO_KEY: &str = "sk-userinfo-PLANTED0123456789abcdef";
 const QUERY_KEY: &str = "sk-query-PLANTED0123456789abcdef";
 const TOML_KEY: &str = "sk-toml-PLANTED0123456789abcdef";
-
-fn data() -> PathBuf {
-    shared_data().unwrap_or_else(|| {
-        panic!("these tests run `flexvln eval` on REVERIE: they need the shared annotation data at ../shared/data (or FLEXVLN_TEST_SHARED)")
-    })
-}
 
 /// An experiment on REVERIE val_unseen whose every role is model `m` at `base_url`.
 fn write_exp(dir: &Path, base_url: &str) -> PathBuf {
@@ -36,14 +31,12 @@ fn write_exp(dir: &Path, base_url: &str) -> PathBuf {
     p
 }
 
-/// `flexvln --data-dir DATA <args>` run from `cwd` with every log level on, where git
-/// cannot find a repository (so nothing can be read from a working tree at run time).
+/// `flexvln <args>` run from `cwd` with every log level on, where git cannot find a
+/// repository (so nothing can be read from a working tree at run time).
 fn flexvln_in(cwd: &Path, args: &[&str]) -> Output {
     let no_repo = cwd.join("not-a-repo");
     std::fs::create_dir_all(&no_repo).unwrap();
     Command::new(env!("CARGO_BIN_EXE_flexvln"))
-        .arg("--data-dir")
-        .arg(data())
         .args(args)
         .current_dir(cwd)
         .env_remove("FLEXVLN_DATA")
@@ -52,6 +45,22 @@ fn flexvln_in(cwd: &Path, args: &[&str]) -> Output {
         .env("GIT_CEILING_DIRECTORIES", cwd)
         .output()
         .expect("spawn flexvln")
+}
+
+/// `flexvln --data-dir <shared data> eval --config EXP --out RUN <more>`, as [`flexvln_in`].
+fn eval_in(cwd: &Path, exp: &Path, run: &Path, more: &[&str]) -> Output {
+    let data = shared_data();
+    let mut args = vec![
+        "--data-dir",
+        data.to_str().unwrap(),
+        "eval",
+        "--config",
+        exp.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ];
+    args.extend_from_slice(more);
+    flexvln_in(cwd, &args)
 }
 
 fn files_under(dir: &Path) -> Vec<PathBuf> {
@@ -88,29 +97,23 @@ fn manifest(run: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap()
 }
 
-#[test]
-fn a_key_in_base_url_is_used_but_never_stored_or_printed() {
-    let server = MockServer::spawn(MockConfig {
-        responder: Responder::from_fn(flexvln::pipeline::scripted::reply),
+fn scripted_mock() -> MockServer {
+    MockServer::spawn(MockConfig {
+        responder: Responder::from_fn(flexvln::agents::flexvln::scripted::reply),
         ..Default::default()
     })
-    .unwrap();
+    .unwrap()
+}
+
+#[test]
+#[ignore = "needs the shared data: run scripts/test.sh"]
+fn a_key_in_base_url_is_used_but_never_stored_or_printed() {
+    let server = scripted_mock();
     let dir = tempfile::tempdir().unwrap();
     let base = format!("http://user:{USERINFO_KEY}@{}/v1?api-key={QUERY_KEY}", server.addr());
     let exp = write_exp(dir.path(), &base);
     let run = dir.path().join("run");
-    let out = flexvln_in(
-        dir.path(),
-        &[
-            "eval",
-            "--config",
-            exp.to_str().unwrap(),
-            "--out",
-            run.to_str().unwrap(),
-            "--limit",
-            "2",
-        ],
-    );
+    let out = eval_in(dir.path(), &exp, &run, &["--limit", "2"]);
     assert!(out.status.success(), "{}", stderr(&out));
     // The key was sent: the query parameter stays on the chat URL, the userinfo becomes basic auth.
     let req = &server.requests()[0];
@@ -126,6 +129,7 @@ fn a_key_in_base_url_is_used_but_never_stored_or_printed() {
 }
 
 #[test]
+#[ignore = "needs the shared data: run scripts/test.sh"]
 fn a_key_in_an_unreachable_base_url_stays_out_of_errors_logs_and_records() {
     // A port nobody listens on: every call fails with a connection error that names the URL.
     let port = std::net::TcpListener::bind("127.0.0.1:0")
@@ -137,18 +141,7 @@ fn a_key_in_an_unreachable_base_url_stays_out_of_errors_logs_and_records() {
     let base = format!("http://user:{USERINFO_KEY}@127.0.0.1:{port}/v1?api-key={QUERY_KEY}");
     let exp = write_exp(dir.path(), &base);
     let run = dir.path().join("run");
-    let out = flexvln_in(
-        dir.path(),
-        &[
-            "eval",
-            "--config",
-            exp.to_str().unwrap(),
-            "--out",
-            run.to_str().unwrap(),
-            "--limit",
-            "1",
-        ],
-    );
+    let out = eval_in(dir.path(), &exp, &run, &["--limit", "1"]);
     // The errors name the endpoint, masked.
     let ledger = std::fs::read_to_string(run.join("ledger.jsonl")).unwrap_or_default();
     let all = format!("{}{}{ledger}", stderr(&out), stdout(&out));
@@ -156,31 +149,39 @@ fn a_key_in_an_unreachable_base_url_stays_out_of_errors_logs_and_records() {
         all.contains(&format!("127.0.0.1:{port}/v1/chat/completions?api-key=***")),
         "the failed calls do not show the masked URL:\n{all}"
     );
-    // `llm bench` too, with its errors.
-    let bench = flexvln_in(
-        dir.path(),
-        &[
-            "llm",
-            "bench",
-            "--base-url",
-            &base,
-            "--model",
-            "mock-model",
-            "--requests",
-            "2",
-            "--concurrency",
-            "2",
-        ],
-    );
-    assert!(!bench.status.success());
-    assert!(stdout(&bench).contains("2 failed"), "{}", stdout(&bench));
     std::fs::remove_file(&exp).unwrap();
     assert_no_key(&out, dir.path(), &[USERINFO_KEY, QUERY_KEY]);
-    assert_no_key(&bench, dir.path(), &[USERINFO_KEY, QUERY_KEY]);
 }
 
 #[test]
-fn config_errors_never_echo_a_key() {
+fn llm_bench_never_prints_a_key_from_base_url() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let dir = tempfile::tempdir().unwrap();
+    let base = format!("http://user:{USERINFO_KEY}@127.0.0.1:{port}/v1?api-key={QUERY_KEY}");
+    let exp = dir.path().join("bench.toml");
+    std::fs::write(
+        &exp,
+        "[llm.models.m]\nmodel = \"mock-model\"\n[llm.retry]\nmax_attempts = 2\nbase_delay_ms = 1\nmax_delay_ms = 2\n",
+    )
+    .unwrap();
+    let args = ["llm", "bench", "--config", exp.to_str().unwrap(), "--base-url", &base];
+    let bench = flexvln_in(
+        dir.path(),
+        &[&args[..], &["--requests", "2", "--concurrency", "2"]].concat(),
+    );
+    assert!(!bench.status.success());
+    let o = stdout(&bench);
+    assert!(o.contains("2 failed") && o.contains("api-key=***"), "{o}");
+    assert_no_key(&bench, dir.path(), &[USERINFO_KEY, QUERY_KEY]);
+}
+
+/// Every broken file given after `args`: the error names the file and what is wrong, never
+/// the key in it.
+fn config_errors_are_masked(args: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("exp.toml");
     // Each broken file, and what its error must still say.
@@ -212,38 +213,46 @@ fn config_errors_never_echo_a_key() {
     ];
     for (text, says) in &cases {
         std::fs::write(&p, text).unwrap();
-        let run = dir.path().join("run");
-        for args in [
-            vec!["eval", "--config", p.to_str().unwrap(), "--out", run.to_str().unwrap()],
-            vec![
-                "llm",
-                "bench",
-                "--config",
-                p.to_str().unwrap(),
-                "--requests",
-                "1",
-                "--concurrency",
-                "1",
-            ],
-        ] {
-            let out = flexvln_in(dir.path(), &args);
-            let e = stderr(&out);
-            assert!(!out.status.success(), "{text}: accepted");
-            assert!(
-                e.contains("exp.toml") && e.contains("***") && e.contains(says),
-                "{text}: {e}"
-            );
-            assert!(
-                !e.contains(TOML_KEY) && !e.contains("PLANTED"),
-                "{text}: the key is echoed:\n{e}"
-            );
-            assert!(!stdout(&out).contains(TOML_KEY));
-        }
+        let mut all = args.to_vec();
+        all.push(p.to_str().unwrap());
+        let out = flexvln_in(dir.path(), &all);
+        let e = stderr(&out);
+        assert!(!out.status.success(), "{text}: accepted");
+        assert!(
+            e.contains("exp.toml") && e.contains("***") && e.contains(says),
+            "{text}: {e}"
+        );
+        assert!(
+            !e.contains(TOML_KEY) && !e.contains("PLANTED"),
+            "{text}: the key is echoed:\n{e}"
+        );
+        assert!(!stdout(&out).contains(TOML_KEY));
     }
 }
 
 #[test]
-fn the_manifest_records_the_revision_the_binary_was_built_from() {
+fn config_errors_never_echo_a_key() {
+    config_errors_are_masked(&["llm", "bench", "--requests", "1", "--concurrency", "1", "--config"]);
+}
+
+#[test]
+#[ignore = "needs the shared data: run scripts/test.sh"]
+fn config_errors_of_eval_never_echo_a_key() {
+    let data = shared_data();
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    config_errors_are_masked(&[
+        "--data-dir",
+        data.to_str().unwrap(),
+        "eval",
+        "--out",
+        run.to_str().unwrap(),
+        "--config",
+    ]);
+}
+
+#[test]
+fn the_binary_knows_the_revision_it_was_built_from() {
     // What the build saw (build.rs), against what git says of the source tree now.
     let built = flexvln::GIT_REVISION;
     let head = Command::new("git")
@@ -257,52 +266,53 @@ fn the_manifest_records_the_revision_the_binary_was_built_from() {
         Some(h) => assert_eq!(built.trim_end_matches("-dirty"), h, "built from {built}, HEAD is {h}"),
         None => assert_eq!(built, "unknown"),
     }
-    let server = MockServer::spawn(MockConfig {
-        responder: Responder::from_fn(flexvln::pipeline::scripted::reply),
-        ..Default::default()
-    })
-    .unwrap();
+    // Asked from outside any checkout, with git unable to find one.
+    let dir = tempfile::tempdir().unwrap();
+    let v = flexvln_in(dir.path(), &["--version"]);
+    assert!(stdout(&v).contains(&format!("({built})")), "{}", stdout(&v));
+}
+
+#[test]
+#[ignore = "needs the shared data: run scripts/test.sh"]
+fn the_manifest_records_the_revision_the_binary_was_built_from() {
+    let server = scripted_mock();
     let dir = tempfile::tempdir().unwrap();
     let exp = write_exp(dir.path(), &server.base_url());
     let run = dir.path().join("run");
     // Run from a directory outside any checkout, with git unable to find one.
-    let out = flexvln_in(
-        dir.path(),
-        &[
-            "eval",
-            "--config",
-            exp.to_str().unwrap(),
-            "--out",
-            run.to_str().unwrap(),
-            "--limit",
-            "1",
-        ],
-    );
+    let out = eval_in(dir.path(), &exp, &run, &["--limit", "1"]);
     assert!(out.status.success(), "{}", stderr(&out));
-    assert_eq!(manifest(&run)["git_revision"].as_str(), Some(built));
-    let v = flexvln_in(dir.path(), &["--version"]);
-    assert!(stdout(&v).contains(built), "{}", stdout(&v));
+    assert_eq!(manifest(&run)["git_revision"].as_str(), Some(flexvln::GIT_REVISION));
 }
 
 #[test]
+fn control_bytes_in_a_model_key_print_escaped() {
+    let dir = tempfile::tempdir().unwrap();
+    let exp = dir.path().join("bench.toml");
+    std::fs::write(&exp, "[llm.models.m]\nmodel = \"mock-model\"\n").unwrap();
+    let key = "m\x1b[2J\rX";
+    let args = ["llm", "bench", "--config", exp.to_str().unwrap(), "--model", key];
+    let out = flexvln_in(
+        dir.path(),
+        &[&args[..], &["--requests", "1", "--concurrency", "1"]].concat(),
+    );
+    assert!(!out.status.success());
+    let e = stderr(&out);
+    assert!(
+        e.contains("m\\x1b[2J\\rX") && !e.contains('\x1b') && !e.contains('\r'),
+        "{e:?}"
+    );
+}
+
+#[test]
+#[ignore = "needs the shared data: run scripts/test.sh"]
 fn an_episode_id_with_control_bytes_prints_escaped() {
     let server = MockServer::spawn(MockConfig::default()).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let exp = write_exp(dir.path(), &server.base_url());
     let run = dir.path().join("run");
     let id = "ep\x1b[2J\x1b]0;pwned\x07\rX\u{202e}";
-    let out = flexvln_in(
-        dir.path(),
-        &[
-            "eval",
-            "--config",
-            exp.to_str().unwrap(),
-            "--out",
-            run.to_str().unwrap(),
-            "--episodes",
-            id,
-        ],
-    );
+    let out = eval_in(dir.path(), &exp, &run, &["--episodes", id]);
     assert!(!out.status.success());
     let e = stderr(&out);
     assert!(e.contains("ep\\x1b[2J\\x1b]0;pwned\\x07\\rX\\u{202e}"), "{e:?}");

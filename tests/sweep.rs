@@ -5,11 +5,11 @@ use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
+use flexvln::agents::EpisodeRecord;
 use flexvln::datadir::DataRoot;
 use flexvln::llm::mock::{Latency, MockConfig, MockServer, Responder};
-use flexvln::pipeline::episode::EpisodeRecord;
-use flexvln::pipeline::run::{eval, EvalOptions};
-use flexvln::pipeline::sweep::{sweep, Sweep, SweepOptions};
+use flexvln::run::sweep::{sweep, Sweep, SweepOptions};
+use flexvln::run::{eval, EvalOptions};
 
 use crate::support::{shared_data, stderr, stdout};
 
@@ -63,12 +63,13 @@ fn walks(dir: &Path) -> BTreeMap<String, Vec<String>> {
         .collect()
 }
 
+#[ignore = "needs the shared data and the models (ONNX Runtime, MiniLM): run scripts/test.sh"]
 #[test]
 fn a_sweep_runs_each_experiment_in_its_own_directory_through_one_cache_with_the_single_run_results() {
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     let root = DataRoot::at(&data);
     let server = MockServer::spawn(MockConfig {
-        responder: Responder::from_fn(flexvln::pipeline::scripted::reply),
+        responder: Responder::from_fn(flexvln::agents::flexvln::scripted::reply),
         ..Default::default()
     })
     .unwrap();
@@ -186,12 +187,13 @@ fn a_sweep_runs_each_experiment_in_its_own_directory_through_one_cache_with_the_
         .all(|r| r.arbitrations == 0 && r.plans.iter().all(|p| p.feasible.is_none())));
 }
 
+#[ignore = "needs the shared data and the models (ONNX Runtime, MiniLM): run scripts/test.sh"]
 #[test]
 fn a_sweep_killed_with_sigkill_resumes_with_every_episode_of_every_run_exactly_once() {
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     let root = DataRoot::at(&data);
     let server = MockServer::spawn(MockConfig {
-        responder: Responder::from_fn(flexvln::pipeline::scripted::reply),
+        responder: Responder::from_fn(flexvln::agents::flexvln::scripted::reply),
         latency: Latency::Fixed(std::time::Duration::from_millis(15)),
         ..Default::default()
     })
@@ -428,9 +430,10 @@ fn bad_sweep_files_are_refused_with_the_file_the_run_and_the_key() {
     assert_eq!(t9.config.llm.model_for_role("planner"), Some("gpt4o"));
 }
 
+#[ignore = "needs the shared data and the models (ONNX Runtime, MiniLM): run scripts/test.sh"]
 #[test]
 fn the_dry_run_lists_the_shipped_ablation_sweep_on_the_ablation_split() {
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("ablations");
     let o = crate::support::flexvln(&[
@@ -453,4 +456,85 @@ fn the_dry_run_lists_the_shipped_ablation_sweep_on_the_ablation_split() {
         "{v}"
     );
     assert!(!out.exists(), "a dry run writes nothing");
+}
+
+#[test]
+fn an_experiment_extends_its_base_with_chains_cycles_refused_and_errors_naming_the_file() {
+    use flexvln::run::ExperimentConfig;
+    let dir = tempfile::tempdir().unwrap();
+    let sub = dir.path().join("sub");
+    std::fs::create_dir_all(&sub).unwrap();
+    let write = |name: &str, text: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let base = write(
+        "base.toml",
+        "[llm.models.m]\nmodel = \"gpt-4o-mini\"\ntemperature = 0.0\n[llm.roles]\nplanner = \"m\"\n[run]\nconcurrency = 8\n[follower]\nmodels = [\"onnx:models/x\"]\n",
+    );
+    // A chain: mid extends base, top extends mid; tables merge, arrays replace.
+    write("mid.toml", "extends = \"base.toml\"\n[run]\nsubset = \"ablation100\"\n");
+    let top = write(
+        "top.toml",
+        "extends = \"mid.toml\"\n[llm.models.m]\ntemperature = 0.5\n[verifier]\nenabled = false\n",
+    );
+    let cfg = ExperimentConfig::load(&top).unwrap();
+    assert_eq!(cfg.llm.models["m"].model, "gpt-4o-mini", "kept from the base");
+    assert_eq!(cfg.llm.models["m"].temperature, 0.5, "overridden");
+    assert_eq!(cfg.run.concurrency, 8);
+    assert_eq!(
+        cfg.run.subset,
+        flexvln::benchmark::subset::Subset::Ablation100,
+        "from the middle"
+    );
+    assert!(!cfg.verifier.enabled);
+    // The effective experiment's hash: a change in a base changes it.
+    let before = cfg.sha256();
+    assert_eq!(ExperimentConfig::load(&top).unwrap().sha256(), before);
+    std::fs::write(
+        &base,
+        std::fs::read_to_string(&base)
+            .unwrap()
+            .replace("concurrency = 8", "concurrency = 9"),
+    )
+    .unwrap();
+    assert_ne!(ExperimentConfig::load(&top).unwrap().sha256(), before);
+    // A base in another directory keeps its relative paths relative to itself.
+    let far = sub.join("far.toml");
+    std::fs::write(&far, "extends = \"../base.toml\"\n").unwrap();
+    let far_cfg = ExperimentConfig::load(&far).unwrap();
+    let spec = far_cfg.follower.models[0].to_string();
+    let root = std::fs::canonicalize(dir.path()).unwrap();
+    assert!(spec.contains(&root.join("models/x").display().to_string()), "{spec}");
+    // A cycle is refused, naming the chain.
+    write("a.toml", "extends = \"b.toml\"\n");
+    let b = write("b.toml", "extends = \"a.toml\"\n");
+    let err = ExperimentConfig::load(&b).unwrap_err().to_string();
+    assert!(
+        err.contains("extends") && err.contains("a.toml -> ") && err.contains("b.toml"),
+        "{err}"
+    );
+    // A bad key names the file that holds it, not the one that was loaded.
+    write("bad_base.toml", "[run]\nconcurrency = 0\n");
+    let child = write("child.toml", "extends = \"bad_base.toml\"\n[planner]\nmax_calls = 3\n");
+    let err = ExperimentConfig::load(&child).unwrap_err().to_string();
+    assert!(
+        err.contains("bad_base.toml") && err.contains("run.concurrency"),
+        "{err}"
+    );
+    let child = write("typo.toml", "extends = \"base.toml\"\n[planner]\nmax_cals = 3\n");
+    let err = ExperimentConfig::load(&child).unwrap_err().to_string();
+    assert!(err.contains("typo.toml") && err.contains("max_cals"), "{err}");
+    let err = ExperimentConfig::load(&write("missing.toml", "extends = \"nope.toml\"\n"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("nope.toml"), "{err}");
+    // The shipped overrides are each runnable alone: they load, and differ from their base.
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let base = ExperimentConfig::load(&configs.join("ablation_planner_gpt4o_mini.toml")).unwrap();
+    let nv = ExperimentConfig::load(&configs.join("ablation_no_verification.toml")).unwrap();
+    assert!(!nv.verifier.enabled && base.verifier.enabled);
+    assert_eq!(nv.llm, base.llm);
+    assert_eq!(nv.run, base.run);
 }

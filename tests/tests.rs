@@ -20,5 +20,6 @@ mod render;
 mod report;
 mod retries;
 mod secrets;
+mod slurm;
 mod structured;
 mod sweep;
