@@ -18,6 +18,8 @@ mod pipeline;
 mod rate_limits;
 mod render;
 mod report;
+mod retries;
+mod secrets;
 mod slurm;
 mod stats;
 mod structured;

@@ -161,17 +161,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
     std::fs::rename(&tmp, path).map_err(|e| io(path, e))
 }
 
-pub(crate) fn git_revision() -> Option<String> {
-    let out = std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .ok()?;
-    out.status
-        .success()
-        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
-}
-
 /// Hold `<dir>/.lock` exclusively for as long as the returned file lives (the OS drops it
 /// when the process dies, SIGKILL included).
 pub(crate) fn lock_dir(dir: &Path, what: &str) -> Result<std::fs::File, EvalError> {

@@ -76,7 +76,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use super::config::{ExperimentConfig, Resolved};
-use super::dir::{git_revision, lock_dir, parse_episode_records, read_manifest, stopped_by_fatal, write_atomic};
+use super::dir::{lock_dir, parse_episode_records, read_manifest, stopped_by_fatal, write_atomic};
 use super::prepare::{check_limiters, prepare, EvalOptions, SharedData};
 use super::session::{union_models, Session, SessionPlan};
 use super::EvalError;
@@ -952,7 +952,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
         "sweep_sha256": sweep.sha256,
         "selection": selection,
         "runs": runs_json,
-        "git_revision": git_revision(),
+        "git_revision": crate::GIT_REVISION,
         "started_unix_s": now_s(),
     });
     let manifest_path = opts.out.join("sweep.json");
