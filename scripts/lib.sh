@@ -15,6 +15,9 @@
 #                                       renamed into place only with the right SHA-256
 #   python_venv                         the tests' virtualenv (networkx, numpy, scipy; pinned),
 #                                       created or completed idempotently; prints its python
+#   exclusive NAME                      hold an exclusive lock (flock on
+#                                       $FLEXVLN_CACHE_ROOT/NAME.lock) until the script exits,
+#                                       waiting for another run that holds it
 #
 # FLEXVLN_CACHE (default ~/.cache/flexvln) holds the wheel cache and the virtualenv; PYTHON
 # names the interpreter that downloads and creates them (default python3).
@@ -37,6 +40,18 @@ h=hashlib.sha256()
 with open(sys.argv[1],"rb") as f:
     for b in iter(lambda: f.read(1<<20), b""): h.update(b)
 print(h.hexdigest())' "$1"
+    fi
+}
+
+# exclusive NAME: two setup runs at once (two terminals, parallel CI jobs on one cache) would
+# build into the same directory and extract into the same files; the second one waits.
+exclusive() {
+    mkdir -p "$FLEXVLN_CACHE_ROOT"
+    command -v flock >/dev/null 2>&1 || return 0
+    exec 9>"$FLEXVLN_CACHE_ROOT/$1.lock"
+    if ! flock -n 9; then
+        log "another $1 run holds $FLEXVLN_CACHE_ROOT/$1.lock: waiting for it"
+        flock 9
     fi
 }
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The main job (README "Two commands"), on a fresh machine with no API key. Idempotently sets up
+# The main job (README.md, "Two commands"; docs/getting-started.md), on a fresh machine with no API key. Idempotently sets up
 # what it needs: the release build, ONNX Runtime and the MiniLM embedding model
 # (scripts/setup_models.sh), llama.cpp's llama-server and SmolLM2-135M-Instruct
 # (scripts/setup_llm.sh), and the REVERIE data (checked, fetched if missing). Then runs the

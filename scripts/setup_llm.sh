@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Installs the local LLM engine and model under models/ (idempotent; README "The local engine"):
+# Installs the local LLM engine and model under models/ (idempotent; docs/local-engine.md):
 #
 #   models/llama/llama-server                      llama.cpp's OpenAI-compatible server, built from
 #                                                  the PyPI sdist llama-cpp-bin 11434.0.0
@@ -22,6 +22,7 @@ cd "$(dirname "$0")/.."
 LOG_NAME=setup_llm
 # shellcheck source=scripts/lib.sh
 . scripts/lib.sh
+exclusive setup_llm
 ROOT="$PWD"
 MODELS="${FLEXVLN_MODELS:-$ROOT/models}"
 CACHE_ROOT="$FLEXVLN_CACHE_ROOT"

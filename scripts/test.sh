@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The test command (README "Run the tests"; .ci/run runs exactly this).
+# The test command (docs/testing.md; .ci/run runs exactly this).
 # Installs what the tests need, idempotently, then runs the one test binary.
 set -euo pipefail
 cd "$(dirname "$0")/.."
