@@ -43,7 +43,8 @@ impl Actor for EpisodeActor {
         let mut fallback = EpisodeRecord::new(&ep);
         // A bug is not the agent's outcome: the episode is not scored and runs again.
         fallback.end_reason = EndReason::Infrastructure;
-        fallback.error = Some("the episode's state machine panicked (a bug); not recorded, resume runs it again".into());
+        fallback.error =
+            Some("the episode's state machine panicked (a bug); not recorded, resume runs it again".into());
         let fut = AssertUnwindSafe(self.agent.episode(ep)).catch_unwind();
         ctx.spawn(fut.into_actor(self).map(move |result, act, ctx| {
             let record = result.unwrap_or(fallback);

@@ -14,13 +14,14 @@ use flexvln::run::exit;
 
 use flexvln::agents::baseline::{self, BaselineAgent};
 use flexvln::benchmark::score::{score_file, ScoreOptions, ScoreReport, ScoringContext};
+use flexvln::benchmark::stats::{self, CiMethod, CiOptions, IntervalSet};
 use flexvln::benchmark::{datasets, metrics, submission, DatasetKind};
 use flexvln::datadir::DataRoot;
 
 #[derive(Parser)]
 #[command(
     name = "flexvln",
-    version,
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("FLEXVLN_GIT_REVISION"), ")"),
     about = "Run and evaluate the FlexVLN agent for Vision-and-Language Navigation"
 )]
 struct Cli {
@@ -75,6 +76,9 @@ enum Command {
     /// Write one self-contained HTML page (and Markdown) of run directories: metric tables,
     /// cost, latency, failure reasons, trajectory plots
     Report(ReportArgs),
+    /// Compare two run directories over their common episodes: B − A per metric with its
+    /// bootstrap interval, exact McNemar (SR, OSR, RGS) and sign-flip (the others) tests
+    Compare(CompareArgs),
     /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
     Llm {
         #[command(subcommand)]
@@ -99,6 +103,49 @@ struct ReportArgs {
     /// Replace an existing page (and its .md); never a file inside a run or an input
     #[arg(long)]
     force: bool,
+    #[command(flatten)]
+    ci: CiArgs,
+}
+
+/// How the confidence intervals are made (docs/statistics.md).
+#[derive(Args)]
+struct CiArgs {
+    /// Bootstrap of the 95 % intervals: auto (whole scans where episodes share scans, else
+    /// episodes), episodes, or scans
+    #[arg(long = "ci", value_name = "METHOD", default_value = "auto", value_parser = ci_method())]
+    ci_method: CiMethod,
+    /// Bootstrap resamples (and random sign patterns of the sign-flip tests)
+    #[arg(long, value_name = "N", default_value_t = stats::DEFAULT_RESAMPLES)]
+    resamples: usize,
+    /// Seed of the resamples
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    ci_seed: u64,
+}
+
+impl CiArgs {
+    fn options(&self) -> Result<CiOptions> {
+        let o = CiOptions {
+            method: self.ci_method,
+            resamples: self.resamples,
+            seed: self.ci_seed,
+            ..Default::default()
+        };
+        o.validate().map_err(|e| anyhow::anyhow!("--{e}"))?;
+        Ok(o)
+    }
+}
+
+#[derive(Args)]
+struct CompareArgs {
+    /// Run A (the base): a run directory written by `eval`, `merge` or `sweep`
+    a: PathBuf,
+    /// Run B: the differences are B − A
+    b: PathBuf,
+    /// Print one JSON object
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    ci: CiArgs,
 }
 
 #[derive(Args)]
@@ -182,6 +229,10 @@ struct SweepArgs {
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
+    /// The run the summary compares every other run with (paired differences with intervals
+    /// and tests; overrides the sweep file's `[sweep] base`)
+    #[arg(long, value_name = "RUN")]
+    base: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -269,6 +320,15 @@ struct MockArgs {
     /// without a model)
     #[arg(long, conflicts_with = "reply")]
     flexvln: bool,
+    /// Answer this fraction (0 to 1) of requests, drawn at random, with 429 rate_limit_exceeded
+    #[arg(long, default_value_t = 0.0, value_name = "FRACTION")]
+    rate_limit_fraction: f64,
+    /// The Retry-After of those 429s, verbatim (e.g. 0.5, 2, 250ms); default: no Retry-After
+    #[arg(long, value_name = "VALUE", requires = "rate_limit_fraction")]
+    rate_limit_retry_after: Option<String>,
+    /// Seed of the random draws (latency, 429s)
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Args)]
@@ -300,6 +360,8 @@ struct ScoreArgs {
     /// Replace an existing --per-episode file (never a file inside a run or the submission)
     #[arg(long)]
     force: bool,
+    #[command(flatten)]
+    ci: CiArgs,
     /// The submission file
     file: PathBuf,
 }
@@ -334,12 +396,31 @@ struct EpisodesArgs {
     force: bool,
 }
 
+/// Log output goes through this: a key that slipped into a log message (a URL, a provider's
+/// error text) is masked before it reaches stderr. (Control characters in untrusted values
+/// are escaped where they are logged, with [`flexvln::redact::escape_control`].)
+struct MaskedStderr;
+
+impl std::io::Write for MaskedStderr {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        // The formatter writes one whole event per call.
+        let text = String::from_utf8_lossy(buf);
+        std::io::stderr()
+            .lock()
+            .write_all(flexvln::redact::mask_secrets(&text).as_bytes())?;
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,flexvln=info".into()),
         )
-        .with_writer(std::io::stderr)
+        .with_writer(|| MaskedStderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let args = Cli::parse();
@@ -348,7 +429,12 @@ fn main() -> ExitCode {
         // A closed stdout (`flexvln … | head`): end quietly, as a process killed by SIGPIPE.
         Err(e) if cli::is_broken_pipe(&e) => ExitCode::from(exit::BROKEN_PIPE),
         Err(e) => {
-            let _ = writeln!(std::io::stderr(), "error: {e:#}");
+            // Errors quote files, ids and providers: no key, no raw control character.
+            let _ = writeln!(
+                std::io::stderr(),
+                "error: {}",
+                flexvln::redact::for_terminal(&format!("{e:#}"))
+            );
             ExitCode::from(exit::ERROR)
         }
     }
@@ -368,12 +454,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Episodes(args) => episodes(&root, args),
         Command::Eval(args) => run_eval(&root, cli.data_dir.as_deref(), args),
         Command::Sweep(args) => run_sweep(&root, cli.data_dir.as_deref(), args),
-        Command::Merge {
-            runs,
-            out,
-            json,
-            force,
-        } => {
+        Command::Merge { runs, out, json, force } => {
             let m = flexvln::run::merge::merge(&root, &runs, &out, force)?;
             if !m.missing.is_empty() {
                 let shown: Vec<&str> = m.missing.iter().take(5).map(String::as_str).collect();
@@ -382,7 +463,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     "warning: {} of the {} selected episodes are in no run ({}{more}; all listed in {}): the metrics cover the {} that are",
                     m.missing.len(),
                     m.selected,
-                    shown.iter().map(|s| s.escape_debug().to_string()).collect::<Vec<_>>().join(", "),
+                    flexvln::redact::escape_control(&shown.join(", ")),
                     out.join("manifest.json").display(),
                     m.episodes
                 );
@@ -391,7 +472,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 outln!("{}", m.metrics)?;
             } else {
                 outln!("{} episodes merged into {}", m.episodes, out.display())?;
-                outln!("metrics: {}", m.metrics)?;
+                print_metrics(&m.metrics)?;
                 out!("{}", m.ledger.table())?;
             }
             // Episodes in no run: the merge is incomplete (finish or resume the shards).
@@ -414,6 +495,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Report(args) => report(&root, args),
+        Command::Compare(args) => {
+            let c = flexvln::report::compare::compare_dirs(&root, &args.a, &args.b, &args.ci.options()?)?;
+            if args.json {
+                outln!("{}", serde_json::to_string(&c.to_json())?)?;
+            } else {
+                out!("{}", c.text())?;
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Llm { cmd } => match cmd {
             LlmCommand::Bench(args) => llm_bench(args),
             LlmCommand::Ledger { file, json } => llm_ledger(&file, json),
@@ -428,6 +518,7 @@ fn report(root: &DataRoot, args: ReportArgs) -> Result<ExitCode> {
         runs: args.runs,
         plots: args.plots,
         plot_episodes: args.plot_episodes,
+        ci: args.ci.options()?,
     };
     let md = args.out.with_extension("md");
     anyhow::ensure!(
@@ -477,14 +568,16 @@ fn load_context(root: &DataRoot, split: &SplitArgs) -> Result<ScoringContext> {
 }
 
 fn score(root: &DataRoot, args: ScoreArgs) -> Result<ExitCode> {
+    let ci = args.ci.options()?;
+    // The output rule first: never into a run, over the submission or an existing file.
+    if let Some(path) = &args.per_episode {
+        flexvln::run::dir::check_output_file(path, &[&args.file], args.force)?;
+    }
     let ctx = load_context(root, &args.split)?;
     let opts = ScoreOptions {
         expand: args.expand,
         allow_missing: args.allow_missing,
     };
-    if let Some(path) = &args.per_episode {
-        flexvln::run::dir::check_output_file(path, &[&args.file], args.force)?;
-    }
     let report = score_file(&ctx, &args.file, opts)?;
     if let Some(path) = &args.per_episode {
         let mut out = String::new();
@@ -496,14 +589,14 @@ fn score(root: &DataRoot, args: ScoreArgs) -> Result<ExitCode> {
     }
     let mut stdout = std::io::stdout().lock();
     if args.json {
-        writeln!(stdout, "{}", serde_json::to_string(&report.to_json())?)?;
+        writeln!(stdout, "{}", serde_json::to_string(&report.to_json_with(&ci))?)?;
     } else {
-        write!(stdout, "{}", render_table(&report))?;
+        write!(stdout, "{}", render_table(&report, &report.intervals(&ci)))?;
     }
     Ok(ExitCode::SUCCESS)
 }
 
-fn render_table(r: &ScoreReport) -> String {
+fn render_table(r: &ScoreReport, ci: &IntervalSet) -> String {
     let mut s = format!("{} {}: {} episodes", r.dataset, r.split, r.episodes);
     if r.episodes != r.total {
         s.push_str(&format!(
@@ -544,6 +637,27 @@ fn render_table(r: &ScoreReport) -> String {
             .collect::<Vec<_>>()
             .join(", ")
     ));
+    if !ci.intervals.is_empty() {
+        s.push_str(&format!(
+            "{} % intervals ({}):\n",
+            stats::fmt_level(ci.level),
+            ci.describe()
+        ));
+        for k in &keys {
+            if let Some(i) = ci.get(k) {
+                s.push_str(&format!(
+                    "{:>8} {:>8.2}  [{:.2}, {:.2}]\n",
+                    k.to_uppercase(),
+                    r.summary.get(k).unwrap_or(0.0),
+                    i.lo,
+                    i.hi
+                ));
+            }
+        }
+        if let Some(n) = &ci.note {
+            s.push_str(&format!("note: {n}\n"));
+        }
+    }
     if r.expanded_steps > 0 {
         s.push_str(&format!("--expand inserted {} viewpoints\n", r.expanded_steps));
     }
@@ -684,6 +798,8 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
             "queue_p50_ms": report.queue_p50_ms, "queue_p95_ms": report.queue_p95_ms, "queue_p99_ms": report.queue_p99_ms,
             "tokens": report.tokens, "cost_usd": report.cost_usd,
             "rpm_limit": report.rpm_limit, "tpm_limit": report.tpm_limit, "errors": report.errors,
+            "in_flight_limit": report.in_flight.as_ref().map(|l| l.limit),
+            "in_flight": report.in_flight,
         });
         outln!("{v}")?;
     } else {
@@ -722,6 +838,14 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
     if args.flexvln {
         cfg.responder = Responder::from_fn(flexvln::agents::flexvln::scripted::reply);
     }
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.rate_limit_fraction),
+        "--rate-limit-fraction {}: expected a fraction between 0 and 1",
+        args.rate_limit_fraction
+    );
+    cfg.rate_limit_fraction = args.rate_limit_fraction;
+    cfg.rate_limit_retry_after = args.rate_limit_retry_after;
+    cfg.seed = args.seed;
     let server = MockServer::spawn_on(cfg, args.port)?;
     outln!("{}", server.base_url())?;
     std::io::stdout().flush()?;
@@ -800,7 +924,7 @@ fn run_eval(root: &DataRoot, data_flag: Option<&Path>, args: EvalArgs) -> Result
             s.wall_s,
             s.out.display()
         )?;
-        outln!("metrics: {}", s.metrics)?;
+        print_metrics(&s.metrics)?;
         outln!("end reasons: {:?}", s.end_reasons)?;
         if s.model_restarts > 0 {
             outln!("model actors restarted {} time(s)", s.model_restarts)?;
@@ -826,9 +950,7 @@ fn run_eval(root: &DataRoot, data_flag: Option<&Path>, args: EvalArgs) -> Result
             s.concurrency
         )?;
         if t.cost_usd == 0.0 && t.calls > t.cache_hits {
-            outln!(
-                "cost: $0 (no prices are configured for these models: a local engine costs only its machine time)"
-            )?;
+            outln!("cost: $0 (no prices are configured for these models: a local engine costs only its machine time)")?;
         }
         out!("{}", s.ledger.table())?;
     }
@@ -861,6 +983,7 @@ fn run_sweep(root: &DataRoot, data_flag: Option<&Path>, args: SweepArgs) -> Resu
     if args.max_usd.is_some() {
         opts.max_usd = args.max_usd;
     }
+    opts.base = args.base.clone();
     opts.progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let root = resume_root(root, data_flag, opts.data_dir.as_deref());
     if args.dry_run {
@@ -896,6 +1019,39 @@ fn run_sweep(root: &DataRoot, data_flag: Option<&Path>, args: SweepArgs) -> Resu
     }
     let resume = format!("flexvln sweep --resume {}", s.out.display());
     Ok(ExitCode::from(report_end(&s.end, "the sweep", &resume)))
+}
+
+/// `metrics.json` for people: the values on one line, their intervals (`ci`) on the next.
+fn print_metrics(metrics: &serde_json::Value) -> std::io::Result<()> {
+    let mut values = metrics.clone();
+    let ci = values.as_object_mut().and_then(|m| m.remove("ci"));
+    outln!("metrics: {values}")?;
+    let Some(ci) = ci.as_ref().and_then(|c| c.as_object()) else {
+        return Ok(());
+    };
+    let cells: Vec<String> = ci
+        .iter()
+        .filter_map(|(k, v)| Some(format!("{k} [{:.2}, {:.2}]", v["lo"].as_f64()?, v["hi"].as_f64()?)))
+        .collect();
+    if let Some(first) = ci.values().next() {
+        outln!(
+            "{} % intervals (bootstrap over {}, docs/statistics.md): {}",
+            stats::fmt_level(first["level"].as_f64().unwrap_or(0.95)),
+            if first["method"] == "scans" {
+                format!("{} scans", first["clusters"])
+            } else {
+                format!("{} episodes", first["episodes"])
+            },
+            cells.join(", ")
+        )?;
+    }
+    Ok(())
+}
+
+/// `--ci` values.
+fn ci_method() -> impl clap::builder::TypedValueParser<Value = CiMethod> {
+    use clap::builder::{PossibleValuesParser, TypedValueParser};
+    PossibleValuesParser::new(CiMethod::NAMES).map(|s| s.parse().unwrap_or_default())
 }
 
 /// `--agent` values of `flexvln baseline`.

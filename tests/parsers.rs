@@ -17,17 +17,21 @@ use flexvln::env::MoveDirection;
 use flexvln::llm::structured;
 
 fn options() -> Vec<MoveText> {
-    ["Go forward to the table, facing toward the kitchen", "Turn left to the door", "Stop here"]
-        .iter()
-        .enumerate()
-        .map(|(i, t)| MoveText {
-            to: format!("vp{i}"),
-            direction: MoveDirection::GoForward,
-            turn_deg: 0.0,
-            distance_m: 1.0,
-            text: t.to_string(),
-        })
-        .collect()
+    [
+        "Go forward to the table, facing toward the kitchen",
+        "Turn left to the door",
+        "Stop here",
+    ]
+    .iter()
+    .enumerate()
+    .map(|(i, t)| MoveText {
+        to: format!("vp{i}"),
+        direction: MoveDirection::GoForward,
+        turn_deg: 0.0,
+        distance_m: 1.0,
+        text: t.to_string(),
+    })
+    .collect()
 }
 
 /// Every parser on one reply; none may panic (their `Result` is theirs to choose).
@@ -47,14 +51,31 @@ fn all_parsers(reply: &str) {
     let _ = text::tokens(reply);
     let _ = text::clauses(reply);
     let _ = text::directions(&text::tokens(reply));
-    let steps = vec![(reply.to_string(), reply.to_string()), ("go to".into(), reply.to_string())];
+    let steps = vec![
+        (reply.to_string(), reply.to_string()),
+        ("go to".into(), reply.to_string()),
+    ];
     let _ = planner::render_steps(&steps);
 }
 
 /// Labels the parsers look for, each possibly cut, cased or followed by odd text.
 const LABELS: [&str; 16] = [
-    "Thought", "Direction", "Guidance", "Feasible", "Reason", "Target", "Position", "Front", "Right", "Back",
-    "Left", "Answer", "Option", "Finished!", "```json", "{\"",
+    "Thought",
+    "Direction",
+    "Guidance",
+    "Feasible",
+    "Reason",
+    "Target",
+    "Position",
+    "Front",
+    "Right",
+    "Back",
+    "Left",
+    "Answer",
+    "Option",
+    "Finished!",
+    "```json",
+    "{\"",
 ];
 
 fn line() -> impl Strategy<Value = String> {
@@ -65,7 +86,10 @@ fn line() -> impl Strategy<Value = String> {
         any::<String>(),
     )
         .prop_map(|(label, cut, colon, rest)| {
-            let mut l: String = label.chars().take(label.chars().count().saturating_sub(cut % 3)).collect();
+            let mut l: String = label
+                .chars()
+                .take(label.chars().count().saturating_sub(cut % 3))
+                .collect();
             if cut % 2 == 1 {
                 l = l.to_uppercase();
             }

@@ -13,13 +13,13 @@ use flexvln::run::{eval, EvalOptions};
 
 use crate::support::{flexvln, shared_data, stderr};
 
-fn text_of(body: &Value, i: usize) -> String {
+pub(crate) fn text_of(body: &Value, i: usize) -> String {
     let c = &body["messages"][i]["content"];
     c.as_str().map(str::to_string).unwrap_or_else(|| c.to_string())
 }
 
 /// Which prompt a request comes from, by its system message.
-fn role(body: &Value) -> &'static str {
+pub(crate) fn role(body: &Value) -> &'static str {
     let sys = text_of(body, 0);
     if sys.contains("candidate actions") {
         "arbiter"
@@ -80,7 +80,7 @@ fn run(
 }
 
 /// A well-behaved model: one guidance, then `Finished!`.
-fn polite(body: &Value) -> String {
+pub(crate) fn polite(body: &Value) -> String {
     match role(body) {
         "planner" if text_of(body, 1).contains("Navigation History:\n(none)") => {
             "Thought: I should look around.\nDirection: Front\nGuidance: Go forward and stop.".into()

@@ -9,9 +9,9 @@
 # It merges $FLEXVLN_OUT/shard-0 .. shard-(N-1) into $FLEXVLN_OUT/merged with `flexvln merge`
 # (which refuses shards of different experiments and episodes present twice, and recomputes
 # the metrics from the per-episode records) and fails -- writing no merged/ -- when a shard
-# is missing, or an episode is in no shard (a shard stopped early: resubmit its index), or an
-# episode ended with a fatal error (budget, bad key: resume that shard). An existing merged/
-# is never overwritten.
+# is missing, or an episode is in no shard (a shard stopped early, or some of its episodes
+# failed on infrastructure or a fatal error: resume or resubmit that shard). An existing
+# merged/ is never overwritten.
 #
 # Environment:
 #   FLEXVLN_OUT     the sweep's directory (required: the array job's $FLEXVLN_OUT)
@@ -51,15 +51,19 @@ done
 staging="$out/.merging-${SLURM_JOB_ID:-$$}"
 rm -rf "$staging"
 started=$(date +%s)
-"$bin" merge "${shards[@]}" --out "$staging" || {
+# Exit 3: the merge is written but some selected episodes are in no shard (docs/getting-started.md,
+# "Exit codes"); a record that is no outcome (an outage, a fatal stop) is never in a shard's
+# episodes.jsonl, so those episodes show up as missing too.
+rc=0
+"$bin" merge "${shards[@]}" --out "$staging" || rc=$?
+if [ "$rc" -eq 3 ]; then
+    die "episodes are in no shard (listed in $staging/manifest.json, missing_episodes): resume or resubmit their shards, then merge again"
+elif [ "$rc" -ne 0 ]; then
     rm -rf "$staging"
-    die "flexvln merge failed"
-}
+    die "flexvln merge failed (exit $rc)"
+fi
 if ! grep -q '"missing_episodes": \[\]' "$staging/manifest.json"; then
     die "episodes are in no shard (listed in $staging/manifest.json, missing_episodes): resume or resubmit their shards, then merge again"
-fi
-if grep -q '"end_reason":"fatal"' "$staging/episodes.jsonl"; then
-    die "episodes ended with a fatal error (budget, key, quota; see $staging/episodes.jsonl): fix it, resume those shards (flexvln eval --resume), then merge again"
 fi
 mv -T "$staging" "$merged"
 echo "merge: $count shards -> $merged in $(($(date +%s) - started)) s"

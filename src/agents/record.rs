@@ -83,7 +83,6 @@ impl std::fmt::Display for EndReason {
     }
 }
 
-
 /// A move made while following a guidance.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct MoveRecord {

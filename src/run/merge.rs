@@ -11,9 +11,7 @@
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
-use super::dir::{
-    check_records, read_records_readonly, resolved, write_results, DirKind, Manifest, Purpose, RunDir,
-};
+use super::dir::{check_records, read_records_readonly, resolved, write_results, DirKind, Manifest, Purpose, RunDir};
 use super::EvalError;
 use crate::agents::EpisodeRecord;
 use crate::benchmark::score::ScoringContext;
@@ -47,11 +45,32 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path, force: bool) -> Resu
         if r_r == out_r || out_r.starts_with(&r_r) || r_r.starts_with(&out_r) {
             return Err(super::dir::DirError::IsInput {
                 path: out.to_path_buf(),
-                input: format!("or holds, or is inside, the run {} (merge into a new directory)", r.display()),
+                input: format!(
+                    "or holds, or is inside, the run {} (merge into a new directory)",
+                    r.display()
+                ),
             }
             .into());
         }
     }
+    // Claimed before anything is read, so a refused output costs nothing; removed again
+    // (when this merge made it) if the inputs turn out not to belong together.
+    let target = match RunDir::create(out, DirKind::Merge, None) {
+        Ok(d) => d,
+        Err(super::dir::DirError::Exists { .. }) if force => RunDir::replace_merge(out, runs)?,
+        Err(e) => return Err(e.into()),
+    };
+    match merge_into(root, runs, first, &target) {
+        Ok(m) => Ok(m),
+        Err(e) => {
+            target.abandon();
+            Err(e)
+        }
+    }
+}
+
+/// The merge itself, into the claimed `target`.
+fn merge_into(root: &DataRoot, runs: &[PathBuf], first: &Path, target: &RunDir) -> Result<MergeSummary, EvalError> {
     let base = Manifest::read(first)?;
     let mut records: Vec<EpisodeRecord> = Vec::new();
     let mut calls = Vec::new();
@@ -78,7 +97,7 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path, force: bool) -> Resu
                     "{}: not a shard of the same run as {}: selection_sha256 differs, and its episode {} is not among the {} episodes {} selected",
                     dir.display(),
                     first.display(),
-                    other.escape_debug(),
+                    crate::redact::escape_control(other),
                     base_ids.len(),
                     first.display()
                 )));
@@ -108,7 +127,7 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path, force: bool) -> Resu
                 return Err(EvalError::Selection(format!(
                     "{}: episode {} is also in another shard",
                     dir.display(),
-                    r.instr_id.escape_debug()
+                    crate::redact::escape_control(&r.instr_id)
                 )));
             }
             records.push(r);
@@ -120,45 +139,30 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path, force: bool) -> Resu
     }
     let dataset = base.dataset_kind()?;
     let scoring = ScoringContext::load(root, dataset, &base.split)?;
-    let target = match RunDir::create(out, DirKind::Merge, None) {
-        Ok(d) => d,
-        Err(super::dir::DirError::Exists { .. }) if force => RunDir::replace_merge(out, runs)?,
-        Err(e) => return Err(e.into()),
-    };
-    let written = (|| {
-        let metrics = write_results(
-            &scoring,
-            &mut records,
-            selection.len(),
-            base.oracle_perception(),
-            target.path(),
-        )?;
-        let lines = |it: &mut dyn Iterator<Item = String>| it.map(|l| l + "\n").collect::<String>();
-        target.write(
-            "episodes.jsonl",
-            lines(&mut records.iter().filter_map(|r| serde_json::to_string(r).ok())).as_bytes(),
-        )?;
-        target.write(
-            "ledger.jsonl",
-            lines(&mut calls.iter().filter_map(|c| serde_json::to_string(c).ok())).as_bytes(),
-        )?;
-        let mut manifest = base.clone();
-        manifest.shard = None;
-        manifest.merged_from = Some(runs.iter().map(|r| resolved(r)).collect());
-        manifest.merged_shards = Some(shards.clone());
-        manifest.episodes = records.iter().map(|r| r.instr_id.clone()).collect();
-        let missing: Vec<String> = selection.iter().filter(|id| !seen.contains(*id)).cloned().collect();
-        manifest.missing_episodes = Some(missing.clone());
-        target.write_manifest(&manifest)?;
-        Ok::<_, EvalError>((metrics, missing))
-    })();
-    let (metrics, missing) = match written {
-        Ok(w) => w,
-        Err(e) => {
-            target.abandon();
-            return Err(e);
-        }
-    };
+    let metrics = write_results(
+        &scoring,
+        &mut records,
+        selection.len(),
+        base.oracle_perception(),
+        target.path(),
+    )?;
+    let lines = |it: &mut dyn Iterator<Item = String>| it.map(|l| l + "\n").collect::<String>();
+    target.write(
+        "episodes.jsonl",
+        lines(&mut records.iter().filter_map(|r| serde_json::to_string(r).ok())).as_bytes(),
+    )?;
+    target.write(
+        "ledger.jsonl",
+        lines(&mut calls.iter().filter_map(|c| serde_json::to_string(c).ok())).as_bytes(),
+    )?;
+    let mut manifest = base.clone();
+    manifest.shard = None;
+    manifest.merged_from = Some(runs.iter().map(|r| resolved(r)).collect());
+    manifest.merged_shards = Some(shards.clone());
+    manifest.episodes = records.iter().map(|r| r.instr_id.clone()).collect();
+    let missing: Vec<String> = selection.iter().filter(|id| !seen.contains(*id)).cloned().collect();
+    manifest.missing_episodes = Some(missing.clone());
+    target.write_manifest(&manifest)?;
     Ok(MergeSummary {
         episodes: records.len(),
         metrics,

@@ -12,11 +12,14 @@
 //! - [`session`]: one actix system executing prepared runs, `concurrency` episodes at a time.
 //! - [`eval`](mod@eval) (`flexvln eval`), [`sweep`] (`flexvln sweep`), [`merge`]
 //!   (`flexvln merge`), [`perceive`] (`flexvln perceive`): the commands.
+//! - [`compare`]: run directories compared episode by episode (`flexvln compare`, the
+//!   report's paired section, a sweep's differences to its base run).
 //!
 //! Dependencies go one way: `eval`/`sweep` → `session` → `runtime`, `prepare` → `dir`,
 //! `config`; the agents ([`crate::agents`]) and the gateway ([`crate::llm`]) know nothing
 //! of runs.
 
+pub mod compare;
 pub mod config;
 pub mod dir;
 pub mod eval;

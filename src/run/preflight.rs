@@ -97,7 +97,10 @@ pub fn check(config: &ExperimentConfig, path: &Path, prompts: &PromptSet) -> Res
         }
     }
     {
-        let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let dir = path
+            .parent()
+            .filter(|d| !d.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
         for (i, f) in config.follower.models.iter().enumerate() {
             match f {
                 FollowerSpec::Onnx(p) => {

@@ -11,8 +11,8 @@ use std::sync::Arc;
 
 use super::config::{ExperimentConfig, InstructionSource};
 use super::dir::{
-    check_records, git_revision, is_outcome, now_unix_s, read_episode_records, read_records_readonly, resolved,
-    write_results, DirError, DirKind, FailureLine, Manifest, Purpose, RecordLog, RunDir, RunPaths, RunSettings, Shard,
+    check_records, is_outcome, now_unix_s, read_episode_records, read_records_readonly, resolved, write_results,
+    DirError, DirKind, FailureLine, Manifest, Purpose, RecordLog, RunDir, RunPaths, RunSettings, Shard,
 };
 use super::EvalError;
 use crate::actors::flexvln::locator::EmbedderFactory;
@@ -402,11 +402,14 @@ pub fn prepare(
         .clone()
         .filter(|_| config.llm.cache.dir.is_relative())
         .unwrap_or_else(|| resolved(&config.llm.cache.dir));
+    let mut shown_config = config.clone();
+    shown_config.llm = config.llm.redacted();
     let manifest = Manifest {
         config_file: config_path.clone(),
         config_sha256: config.sha256(),
         config_hash: Some("effective".into()),
-        config: serde_json::to_value(&config).unwrap_or_default(),
+        // Keys inside base URLs never reach the run directory.
+        config: serde_json::to_value(&shown_config).unwrap_or_default(),
         prompts: shared.prompts.hashes(),
         models: config
             .llm
@@ -414,7 +417,7 @@ pub fn prepare(
             .iter()
             .map(|(k, m)| (k.clone(), m.describe()))
             .collect(),
-        git_revision: git_revision(),
+        git_revision: Some(crate::GIT_REVISION.to_string()),
         dataset: kind.name().to_string(),
         split: config.run.split.clone(),
         episodes: episodes.iter().map(|e| e.instr_id.clone()).collect(),
@@ -457,8 +460,20 @@ pub fn prepare(
         }
     };
     match finish_prepare(
-        shared, opts, parent, config, config_path, scoring, objects, precomputed, embedder, episodes, previous, dir,
-        cache_dir, started,
+        shared,
+        opts,
+        parent,
+        config,
+        config_path,
+        scoring,
+        objects,
+        precomputed,
+        embedder,
+        episodes,
+        previous,
+        dir,
+        cache_dir,
+        started,
     ) {
         Ok(r) => Ok(r),
         Err((e, dir)) => {

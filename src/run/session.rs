@@ -95,6 +95,8 @@ struct Live {
     agent: Arc<dyn Agent>,
     /// Why this run stopped early (its own budget); the session's stop covers the rest.
     stopped: Arc<Mutex<Option<StopCause>>>,
+    /// The run's gateway front (its in-flight limits are logged at the end).
+    front: actix::Addr<LlmGatewayActor>,
     remaining: usize,
     records: Vec<EpisodeRecord>,
     failed: Vec<EpisodeRecord>,
@@ -179,6 +181,10 @@ impl Session {
             let stop = SessionStop::default();
             watch_signals(stop.clone(), p.grace, p.resume_hint.clone());
             drive(&gateways, &mut live, p, b, many, &stop).await;
+            // Where each adaptive in-flight limit settled (all runs share the gateway).
+            if let Some(l) = live.first() {
+                crate::actors::gateway::log_in_flight_limits(&l.front).await;
+            }
             Ok(live
                 .into_iter()
                 .map(|l| {
@@ -222,7 +228,7 @@ async fn start_runs(
         }
     }
     let mut live: Vec<Live> = Vec::with_capacity(runs.len());
-    for (run, (agent, _front)) in runs.into_iter().zip(started) {
+    for (run, (agent, front)) in runs.into_iter().zip(started) {
         if let Some(p) = plan.chaos {
             spawn_chaos(agent.clone(), p);
         }
@@ -231,6 +237,7 @@ async fn start_runs(
             run: Some(run),
             agent,
             stopped: Arc::new(Mutex::new(None)),
+            front,
             remaining,
             records: Vec::new(),
             failed: Vec::new(),
@@ -357,7 +364,10 @@ async fn drive(
         let l = &mut live[i];
         l.remaining -= 1;
         match r {
-            Some(Err(id)) => tracing::error!(episode = %id.escape_debug(), "episode actor ended without a record"),
+            Some(Err(id)) => tracing::error!(
+                episode = %crate::redact::escape_control(&id),
+                "episode actor ended without a record"
+            ),
             Some(Ok(rec)) => record(l, rec, plan, stop, &mut progress, bar, gateways, many).await,
             None => {}
         }
@@ -396,11 +406,12 @@ async fn record(
     many: bool,
 ) {
     let name = l.run.as_ref().map(|r| r.name.clone()).unwrap_or_default();
-    let why = || rec.error.clone().unwrap_or_else(|| rec.end_reason.to_string()).escape_debug().to_string();
+    // Provider text and ids: escaped (and keys masked) before they reach the terminal.
+    let why = || crate::redact::for_terminal(rec.error.as_deref().unwrap_or(rec.end_reason.as_str()));
     match rec.end_reason {
         EndReason::Infrastructure => {
             progress.consecutive_failures += 1;
-            tracing::warn!(episode = %rec.instr_id.escape_debug(), "not recorded (an outage, run again by --resume): {}", why());
+            tracing::warn!(episode = %crate::redact::escape_control(&rec.instr_id), "not recorded (an outage, run again by --resume): {}", why());
             if plan.breaker > 0 && progress.consecutive_failures >= plan.breaker {
                 let cause = StopCause::Breaker {
                     failures: progress.consecutive_failures,
@@ -424,7 +435,7 @@ async fn record(
             if budget && !session_budget {
                 let mut s = l.stopped.lock().unwrap_or_else(|p| p.into_inner());
                 if s.is_none() {
-                    tracing::error!("stopping run {}: {cause}", name.escape_debug());
+                    tracing::error!("stopping run {}: {cause}", crate::redact::escape_control(&name));
                     *s = Some(cause);
                 }
             } else if stop.stop(cause.clone()) {
@@ -453,7 +464,7 @@ async fn record(
         0.0
     };
     let shown = if many {
-        format!("{} | ", name.escape_debug())
+        format!("{} | ", crate::redact::escape_control(&name))
     } else {
         String::new()
     };
@@ -484,8 +495,12 @@ async fn finish(l: &mut Live, stop: &SessionStop, many: bool) {
         let done = r.finish(records, failed, cause, n);
         if many {
             match &done {
-                Ok(s) => tracing::info!(run = %name.escape_debug(), episodes = s.episodes, "run finished"),
-                Err(e) => tracing::error!(run = %name.escape_debug(), "cannot write the run's results: {e}"),
+                Ok(s) => {
+                    tracing::info!(run = %crate::redact::escape_control(&name), episodes = s.episodes, "run finished")
+                }
+                Err(e) => {
+                    tracing::error!(run = %crate::redact::escape_control(&name), "cannot write the run's results: {e}")
+                }
             }
         }
         done

@@ -17,9 +17,9 @@ use std::sync::Arc;
 use crate::actors::flexvln::verifier::{AskModel, VerifierActor};
 use crate::actors::gateway::{chat, LlmGatewayActor};
 use crate::actors::supervision::{ask_actor, ModelError};
+use crate::agents::{EndReason, FailureClass};
 use crate::llm::reask::{ask_parsed, AskError};
 use crate::llm::structured::ReplySchema;
-use crate::agents::{EndReason, FailureClass};
 use crate::llm::{ChatRequest, LlmConfig, LlmError, Message};
 use crate::prompts::{PromptError, PromptSet};
 
@@ -172,9 +172,9 @@ pub fn llm_class(l: &LlmError) -> FailureClass {
     match l {
         // The request itself was refused (a 4xx other than 408/409/429): asking again sends
         // the same request, so it is the episode's outcome, as an unusable reply is.
-        LlmError::Failed {
-            status: Some(s), ..
-        } if (400..500).contains(s) && !matches!(s, 408 | 409 | 425 | 429) => FailureClass::Agent,
+        LlmError::Failed { status: Some(s), .. } if (400..500).contains(s) && !matches!(s, 408 | 409 | 425 | 429) => {
+            FailureClass::Agent
+        }
         // No answer, timeouts, 5xx, 429 beyond the retry budget, malformed replies; the
         // gateway restarting.
         _ => FailureClass::Infrastructure,

@@ -305,14 +305,12 @@ impl<'a> Walk<'a> {
         mv
     }
 
-    /// A move as text. Only what this episode can know goes in: the objects annotated at
-    /// `to` and the episode's own draws, never a run-wide memo (which episode asked first
-    /// would change the text, and so the requests).
     fn describe(&mut self, from: NodeIx, to: NodeIx, heading: f64) -> MoveText {
         let names = self.s.objects.visible_names(&self.ep.scan, self.graph.id(to));
+        let position = self.s.perception.known_position(&self.ep.scan, self.graph.id(to));
         let at_to = Surroundings {
             objects: &names,
-            position: None,
+            position: position.as_deref(),
         };
         describe::describe(self.graph, from, to, heading, &at_to, &mut self.rng)
     }

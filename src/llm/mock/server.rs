@@ -325,12 +325,15 @@ async fn serve_conn(shared: Arc<Shared>, mut stream: TcpStream) {
             }
         };
         let keep_alive = req.keep_alive();
-        let _in_flight = is_chat_path(req.path()).then(|| InFlight::enter(&shared));
+        let mut in_flight = is_chat_path(req.path()).then(|| InFlight::enter(&shared));
         match route(&shared, req).await {
             Outcome::Reply(resp) => {
                 let resp = add_limit_headers(&shared, resp);
                 let mut out = resp.head(!keep_alive);
                 out.extend_from_slice(&resp.body);
+                // No longer in flight once the answer is handed to the socket: a client that
+                // has read it (and then asks for the stats) must see it counted out.
+                drop(in_flight.take());
                 if stream.write_all(&out).await.is_err() {
                     return;
                 }
@@ -355,6 +358,7 @@ async fn serve_conn(shared: Arc<Shared>, mut stream: TcpStream) {
                 let resp = add_limit_headers(&shared, resp);
                 let mut out = resp.head(true);
                 out.extend_from_slice(&resp.body[..resp.body.len() / 2]);
+                drop(in_flight.take());
                 let _ = stream.write_all(&out).await;
                 let _ = stream.flush().await;
                 let _ = stream.shutdown().await;
@@ -464,17 +468,7 @@ async fn chat(shared: &Shared, req: HttpRequest) -> Outcome {
             headers,
             body: body.into_bytes(),
         }),
-        Behaviour::RateLimited { retry_after } => {
-            let msg = format!(
-                "Rate limit reached for {} in organization org-mock on requests per min (RPM). Please try again later.",
-                model_of(&body)
-            );
-            let mut r = Response::json(429, &error_json(&msg, "requests", Some("rate_limit_exceeded")));
-            if let Some(v) = retry_after {
-                r = r.with_header("retry-after", v);
-            }
-            Outcome::Reply(r)
-        }
+        Behaviour::RateLimited { retry_after } => rate_limited(model_of(&body), retry_after),
         Behaviour::InsufficientQuota => error_reply(
             429,
             "You exceeded your current quota, please check your plan and billing details.",
@@ -527,6 +521,18 @@ async fn chat(shared: &Shared, req: HttpRequest) -> Outcome {
     }
 }
 
+/// 429 `rate_limit_exceeded`, with `retry-after: <value>` verbatim if Some.
+fn rate_limited(model: &str, retry_after: Option<String>) -> Outcome {
+    let msg = format!(
+        "Rate limit reached for {model} in organization org-mock on requests per min (RPM). Please try again later."
+    );
+    let mut r = Response::json(429, &error_json(&msg, "requests", Some("rate_limit_exceeded")));
+    if let Some(v) = retry_after {
+        r = r.with_header("retry-after", v);
+    }
+    Outcome::Reply(r)
+}
+
 fn unknown_model(model: &str) -> Outcome {
     error_reply(
         404,
@@ -569,6 +575,9 @@ async fn success(shared: &Shared, body: &Value, b: Behaviour) -> Outcome {
     let cost = p + max_tokens.unwrap_or(c);
     if let Err(hit) = shared.admit(cost, Instant::now()) {
         return limit_reply(model, &hit);
+    }
+    if let Some(retry_after) = shared.draw_random_429() {
+        return rate_limited(model, retry_after);
     }
     let latency = shared.sample_latency();
     if !latency.is_zero() {

@@ -263,7 +263,10 @@ mod tests {
         let mut b = manifest(json!({"run": {"seed": 1, "stop_grace_s": 5}}));
         b.config_sha256 = "other".into();
         let d = a.differences(&b, Purpose::Merge);
-        assert_eq!(d, vec!["config_sha256 (the effective experiment: run.seed: 0 -> 1)".to_string()]);
+        assert_eq!(
+            d,
+            vec!["config_sha256 (the effective experiment: run.seed: 0 -> 1)".to_string()]
+        );
         // The operational keys never differ.
         let mut c = manifest(json!({"run": {"seed": 0, "stop_grace_s": 5}}));
         c.episodes.pop();

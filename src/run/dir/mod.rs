@@ -235,15 +235,15 @@ impl RunDir {
             if let Some(m) = MARKERS.iter().find(|m| names.iter().any(|n| n == *m)) {
                 let held = if *m == "sweep.json" { "sweep" } else { "run" };
                 let hint = match (kind, held) {
-                    (DirKind::Run, "run") => format!(
-                        "use --resume {} to continue it, or another --out",
-                        path.display()
-                    ),
-                    (DirKind::Sweep, "sweep") => format!(
-                        "use --resume {} to continue it, or another --out",
-                        path.display()
-                    ),
-                    (DirKind::Merge, "run") => "give another --out (or --force to replace an earlier merge)".to_string(),
+                    (DirKind::Run, "run") => {
+                        format!("use --resume {} to continue it, or another --out", path.display())
+                    }
+                    (DirKind::Sweep, "sweep") => {
+                        format!("use --resume {} to continue it, or another --out", path.display())
+                    }
+                    (DirKind::Merge, "run") => {
+                        "give another --out (or --force to replace an earlier merge)".to_string()
+                    }
                     _ => "give another --out".to_string(),
                 };
                 return Err(DirError::Exists {
@@ -570,7 +570,7 @@ pub fn check_records(path: &Path, parsed: &ParsedRecords, selected: &[String]) -
 
 /// An id from a file, safe to print (control characters escaped).
 pub fn shown(id: &str) -> String {
-    id.escape_debug().to_string()
+    crate::redact::escape_control(id).into_owned()
 }
 
 /// Appends records to a run's `episodes.jsonl`, fsynced; a failed write is an error.
@@ -674,17 +674,6 @@ pub fn submission_entries(records: &[EpisodeRecord]) -> Vec<crate::benchmark::su
 /// What `metrics.json` says when perception used ground-truth annotations.
 pub const ORACLE_NOTE: &str =
     "REVERIE ground-truth object annotations (an oracle detector, stronger than the paper's Faster R-CNN)";
-
-pub(crate) fn git_revision() -> Option<String> {
-    let out = std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .ok()?;
-    out.status
-        .success()
-        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
-}
 
 pub(crate) fn now_unix_s() -> u64 {
     std::time::SystemTime::now()
