@@ -121,3 +121,52 @@ where
     }
     Err(last)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An actor whose async handler panics on request (after an await, as a parser would).
+    #[derive(Default)]
+    struct Flaky {
+        restarts: u32,
+    }
+
+    impl Actor for Flaky {
+        type Context = Context<Self>;
+    }
+
+    impl Supervised for Flaky {
+        fn restarting(&mut self, _: &mut Context<Self>) {
+            self.restarts += 1;
+        }
+    }
+
+    #[derive(Message)]
+    #[rtype(result = "Result<u32, ModelError>")]
+    struct Ask(bool);
+
+    impl Handler<Ask> for Flaky {
+        type Result = ResponseActFuture<Self, Result<u32, ModelError>>;
+        fn handle(&mut self, m: Ask, _: &mut Context<Self>) -> Self::Result {
+            let restarts = self.restarts;
+            guarded_async("flaky", async move {
+                tokio::task::yield_now().await;
+                if m.0 {
+                    panic!("a reply no parser expected");
+                }
+                Ok(restarts)
+            })
+        }
+    }
+
+    #[actix::test]
+    async fn a_panic_in_an_async_handler_stops_the_actor_and_its_supervisor_restarts_it() {
+        let addr = Supervisor::start(|_| Flaky::default());
+        assert_eq!(addr.send(Ask(false)).await.unwrap(), Ok(0));
+        assert_eq!(addr.send(Ask(true)).await.unwrap(), Err(ModelError::Crashed("flaky")));
+        // The restarted actor answers again (and counts its restart).
+        let again = ask_actor(&addr, || Ask(false)).await;
+        assert_eq!(again, Ok(1));
+    }
+}

@@ -454,15 +454,28 @@ fn a_model_behind_the_http_protocol_walks_exactly_as_it_does_in_process() {
         open = open_sessions(&server.url);
     }
     assert_eq!(open, 0, "sessions left open");
-    // The server dies (SIGKILL): episodes end with an error naming it; the run still completes.
+    // The server dies (SIGKILL): a run against it is refused before its directory is made,
+    // naming the follower (an outage is never an episode's outcome).
     let url = server.url.clone();
     drop(server);
-    let dead = run("dead", &[&url], 3);
-    assert_eq!(dead.len(), 3);
-    for r in &dead {
-        assert_eq!(r.end_reason, "error");
-        assert!(r.error.as_deref().unwrap_or_default().contains(&url), "{:?}", r.error);
-    }
+    let dead = tmp.path().join("dead");
+    std::fs::create_dir_all(&dead).unwrap();
+    let err = eval(
+        &root,
+        &EvalOptions {
+            config: follower_config(&dead, &[&url], ""),
+            out: dead.join("run"),
+            limit: Some(3),
+            ..Default::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("follower.models[0]") && err.contains("cannot connect"),
+        "{err}"
+    );
+    assert!(!dead.join("run").exists());
 }
 
 #[ignore = "needs the shared data: run scripts/test.sh"]

@@ -386,16 +386,13 @@ fn the_precomputed_source_feeds_the_planner_and_a_missing_observation_ends_the_e
         !s.ledger.by_role.contains_key("perception"),
         "no position call with precomputed observations"
     );
-    let r = &records(&dir.path().join("run"))[0];
     // The followers moved on to a viewpoint the file does not cover: the episode ends there,
-    // with the reason, instead of inventing an observation.
-    assert!(r.trajectory.len() > 1, "{r:?}");
-    assert_eq!(r.end_reason, "error");
-    assert!(
-        r.error.as_deref().unwrap().contains("no precomputed observation"),
-        "{:?}",
-        r.error
-    );
+    // with the reason, instead of inventing an observation; a missing input is not an
+    // outcome (not recorded or scored: in failures.jsonl, run again by --resume).
+    assert!(records(&dir.path().join("run")).is_empty());
+    assert_eq!(s.end_reasons.get("infrastructure"), Some(&1), "{:?}", s.end_reasons);
+    let failures = std::fs::read_to_string(dir.path().join("run/failures.jsonl")).unwrap();
+    assert!(failures.contains("no precomputed observation"), "{failures}");
 }
 
 #[actix::test]
@@ -636,7 +633,7 @@ fn the_vlm_source_renders_views_talks_twice_and_feeds_planner_verifier_and_perce
 
 #[ignore = "needs the shared data and the models (ONNX Runtime, MiniLM): run scripts/test.sh"]
 #[test]
-fn the_budget_stops_a_run_gracefully_and_every_episode_is_recorded_with_its_cost() {
+fn the_budget_stops_a_run_gracefully_and_only_outcomes_are_recorded_with_their_cost() {
     let data = shared_data();
     let server = MockServer::spawn(MockConfig {
         responder: Responder::from_fn(polite),
@@ -655,25 +652,39 @@ fn the_budget_stops_a_run_gracefully_and_every_episode_is_recorded_with_its_cost
         ..Default::default()
     };
     let s = eval(&DataRoot::at(&data), &opts).unwrap();
-    // Some episodes fit the budget, the next one hits it, and no episode starts after that.
+    // Some episodes fit the budget, the next one hits it (not an outcome: not recorded, in
+    // failures.jsonl), and no episode starts after that.
     let recs = records(&dir.path().join("run"));
-    assert_eq!(s.end_reasons.get("fatal"), Some(&1), "{:?}", s.end_reasons);
-    assert!(s.episodes < 6 && s.episodes == recs.len(), "{:?}", s.end_reasons);
-    let finished: Vec<&EpisodeRecord> = recs.iter().filter(|r| r.end_reason == "finished").collect();
-    let stopped: Vec<&EpisodeRecord> = recs.iter().filter(|r| r.end_reason == "fatal").collect();
-    assert!(!finished.is_empty() && !stopped.is_empty(), "{:?}", s.end_reasons);
+    assert_eq!(s.end_reasons.get("budget"), Some(&1), "{:?}", s.end_reasons);
     assert!(
-        stopped.iter().all(|r| r.error.as_deref().unwrap().contains("budget")),
-        "{stopped:?}"
+        matches!(s.end, flexvln::run::RunEnd::Stopped(flexvln::run::StopCause::Budget(_))),
+        "{:?}",
+        s.end
+    );
+    assert!(s.episodes < 6 && s.episodes == recs.len(), "{:?}", s.end_reasons);
+    let finished: Vec<&EpisodeRecord> = recs
+        .iter()
+        .filter(|r| r.end_reason == flexvln::agents::EndReason::Finished)
+        .collect();
+    assert!(
+        !finished.is_empty() && finished.len() == recs.len(),
+        "{:?}",
+        s.end_reasons
+    );
+    let failures = std::fs::read_to_string(dir.path().join("run/failures.jsonl")).unwrap();
+    assert_eq!(failures.lines().count(), 1, "{failures}");
+    assert!(
+        failures.contains("\"budget\"") && failures.contains("budget reached"),
+        "{failures}"
     );
     assert!(
         s.ledger.total.cost_usd >= 0.005 && s.ledger.total.cost_usd < 0.02,
         "${}",
         s.ledger.total.cost_usd
     );
-    // Per-episode cost in the records adds up to the ledger's.
+    // Per-episode cost in the records adds up to the ledger's, less the stopped episode's.
     let sum: f64 = recs.iter().map(|r| r.cost_usd).sum();
-    assert!((sum - s.ledger.total.cost_usd).abs() < 1e-12);
+    assert!(sum > 0.0 && sum <= s.ledger.total.cost_usd + 1e-12);
     assert!(finished
         .iter()
         .all(|r| r.llm_calls > 0 && r.tokens > 0 && r.cost_usd > 0.0));
@@ -861,7 +872,7 @@ fn shards_merge_into_the_unsharded_run_and_bad_merges_are_refused() {
     assert_eq!(parts.iter().map(|p| p.episodes).sum::<usize>(), 9);
     assert!(parts.iter().all(|p| p.episodes == 3), "round-robin shards are even");
     let shard_dirs: Vec<PathBuf> = (0..3).map(|i| dir.path().join(format!("shard{i}"))).collect();
-    let merged = flexvln::run::merge::merge(&root, &shard_dirs, &dir.path().join("merged")).unwrap();
+    let merged = flexvln::run::merge::merge(&root, &shard_dirs, &dir.path().join("merged"), false).unwrap();
     assert_eq!(merged.episodes, 9);
     assert_eq!(
         merged.metrics, whole.metrics,
@@ -876,6 +887,7 @@ fn shards_merge_into_the_unsharded_run_and_bad_merges_are_refused() {
         &root,
         &[shard_dirs[0].clone(), shard_dirs[0].clone()],
         &dir.path().join("dup"),
+        false,
     )
     .unwrap_err()
     .to_string();
@@ -904,6 +916,7 @@ fn shards_merge_into_the_unsharded_run_and_bad_merges_are_refused() {
         &root,
         &[shard_dirs[0].clone(), dir.path().join("foreign")],
         &dir.path().join("mixed"),
+        false,
     )
     .unwrap_err()
     .to_string();
@@ -946,6 +959,7 @@ fn shards_merge_into_the_unsharded_run_and_bad_merges_are_refused() {
         &root,
         &[head.clone(), dir.path().join("rest")],
         &dir.path().join("joined"),
+        false,
     )
     .unwrap();
     assert_eq!((joined.episodes, joined.selected), (9, 9));
@@ -955,7 +969,8 @@ fn shards_merge_into_the_unsharded_run_and_bad_merges_are_refused() {
         "the head and its rest score as the whole run"
     );
     // The head alone: merged, and the 4 missing episodes are named, in selection order.
-    let alone = flexvln::run::merge::merge(&root, std::slice::from_ref(&head), &dir.path().join("alone")).unwrap();
+    let alone =
+        flexvln::run::merge::merge(&root, std::slice::from_ref(&head), &dir.path().join("alone"), false).unwrap();
     assert_eq!((alone.episodes, alone.selected, &alone.missing), (5, 9, &rest));
     let m: Value = serde_json::from_slice(&std::fs::read(dir.path().join("alone/manifest.json")).unwrap()).unwrap();
     assert_eq!(m["missing_episodes"], serde_json::json!(rest));
@@ -970,7 +985,7 @@ fn shards_merge_into_the_unsharded_run_and_bad_merges_are_refused() {
         },
     )
     .unwrap();
-    let err = flexvln::run::merge::merge(&root, &[head, dir.path().join("wider")], &dir.path().join("bad"))
+    let err = flexvln::run::merge::merge(&root, &[head, dir.path().join("wider")], &dir.path().join("bad"), false)
         .unwrap_err()
         .to_string();
     assert!(

@@ -103,7 +103,7 @@ fn a_sweep_runs_each_experiment_in_its_own_directory_through_one_cache_with_the_
     assert!(
         s.rows
             .iter()
-            .all(|r| r.status == "finished" && r.episodes == 4 && r.selected == 4),
+            .all(|r| r.status == flexvln::run::sweep::RowStatus::Finished && r.episodes == 4 && r.selected == 4),
         "{}",
         s.table()
     );
@@ -220,7 +220,10 @@ fn a_sweep_killed_with_sigkill_resumes_with_every_episode_of_every_run_exactly_o
         },
     )
     .unwrap();
-    assert!(reference.rows.iter().all(|r| r.status == "finished"));
+    assert!(reference
+        .rows
+        .iter()
+        .all(|r| r.status == flexvln::run::sweep::RowStatus::Finished));
 
     experiment(
         dir.path(),

@@ -25,3 +25,4 @@ mod slurm;
 mod stats;
 mod structured;
 mod sweep;
+mod trust;

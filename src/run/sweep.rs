@@ -1037,7 +1037,13 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
     } else {
         RunDir::create(&opts.out, DirKind::Sweep, None)?
     };
-    let cache_dir = resolved(&sweep.llm.cache.dir);
+    // A resume reads the cache the sweep started with, from whatever directory it runs in.
+    let stored_cache = if opts.resume && sweep.llm.cache.dir.is_relative() {
+        SweepManifest::read(&opts.out).ok().and_then(|m| m.paths.cache_dir)
+    } else {
+        None
+    };
+    let cache_dir = stored_cache.unwrap_or_else(|| resolved(&sweep.llm.cache.dir));
     let mut manifest = SweepManifest {
         name: sweep.name.clone(),
         sweep_file: resolved(&sweep.file),
