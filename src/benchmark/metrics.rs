@@ -1,6 +1,6 @@
 //! The official metrics, per episode, and their aggregation.
 //!
-//! Each function below follows one official evaluator line by line (see the README for the
+//! Each function below follows one official evaluator line by line (see docs/metrics.md for the
 //! formulas and their sources). They take the agent's path with consecutive repeats already
 //! collapsed ([`collapse_repeats`]); repeats change no distance, only DTW, and the reference
 //! notes define the path with them collapsed.

@@ -1,7 +1,7 @@
 //! SOON: the official JSON list, or DUET's JSON-lines (`*.jsonl`, one item per line).
 //!
 //! No SOON annotations are public on GitHub, so this loader accepts the schema both
-//! distributions share (see the README):
+//! distributions share (see docs/data.md):
 //!
 //! ```text
 //! { "path_id": "123" | 123,        optional, default: the record index
