@@ -420,7 +420,8 @@ fn toy_run(dir: &Path, name: &str, records: &[Value], metrics: Option<Value>) ->
 fn report(data: &Path, runs: &[&Path], out: &Path) -> Output {
     let mut args = vec!["--data-dir".to_string(), data.display().to_string(), "report".into()];
     args.extend(runs.iter().map(|r| r.display().to_string()));
-    args.extend(["--out".into(), out.display().to_string()]);
+    // The tests write one page again and again: replacing it takes --force.
+    args.extend(["--out".into(), out.display().to_string(), "--force".into()]);
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     flexvln(&args)
 }

@@ -457,6 +457,7 @@ fn the_report_shows_intervals_under_each_run_and_a_paired_section_for_runs_shari
         a.to_str().unwrap(),
         "--out",
         page.to_str().unwrap(),
+        "--force",
         "--plots",
         "0",
     ]);
@@ -475,6 +476,7 @@ fn the_report_shows_intervals_under_each_run_and_a_paired_section_for_runs_shari
         far.to_str().unwrap(),
         "--out",
         page.to_str().unwrap(),
+        "--force",
         "--plots",
         "0",
     ]);

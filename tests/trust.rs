@@ -770,7 +770,7 @@ fn the_same_episodes_send_the_same_requests_at_any_concurrency_and_a_killed_run_
     );
     // Killed with SIGKILL and resumed with the cache: what was answered before the kill is
     // not asked of the provider again.
-    let server = mock(30);
+    let server = mock(100);
     let cache = dir.path().join("cache");
     let config = experiment(dir.path(), "cached.toml", &server.base_url(), Some(&cache), "", "");
     let out = dir.path().join("killed");
@@ -786,15 +786,15 @@ fn the_same_episodes_send_the_same_requests_at_any_concurrency_and_a_killed_run_
             "3",
         ],
     );
-    wait_lines(&out.join("episodes.jsonl"), 3, Duration::from_secs(60));
+    wait_lines(&out.join("episodes.jsonl"), 6, Duration::from_secs(60));
     child.kill().unwrap();
     child.wait().unwrap();
     let killed_at = Instant::now();
-    // Answered (and cached) well before the kill: a 30 ms call is long done after 1 s.
+    // Answered (and cached) well before the kill: a 100 ms call is long done 600 ms later.
     let answered: BTreeSet<String> = server
         .requests()
         .into_iter()
-        .filter(|r| r.at + Duration::from_secs(1) < killed_at)
+        .filter(|r| r.at + Duration::from_millis(600) < killed_at)
         .map(|r| r.body.to_string())
         .collect();
     assert!(!answered.is_empty());

@@ -46,7 +46,7 @@ pub fn perceive(root: &DataRoot, opts: &PerceiveOptions) -> Result<usize, EvalEr
     let inputs = [opts.config.as_path()];
     super::dir::check_output_file(&opts.out, &inputs, false)?;
     super::dir::check_output_file(&ledger_path, &inputs, false)?;
-    super::preflight::check(&config, &opts.config, &prompts)?;
+    super::preflight::check(&config, &opts.config, &prompts, super::preflight::Checks::Everything)?;
     let store = GraphStore::open(&root.connectivity_dir())?;
     let scans: Vec<String> = match &opts.scans {
         Some(s) => s.clone(),

@@ -8,6 +8,9 @@
 //! - every endpoint a role calls accepts a TCP connection (models with `spawn = true` are
 //!   started by the run itself and skipped), and so does every `http://` follower;
 //! - every `onnx:` follower directory holds `model.onnx`, `vocab.txt` and `meta.json`.
+//!
+//! A dry run (`sweep --dry-run`) makes only the checks of files ([`Checks::Files`]): it is
+//! meant to work on a machine without the keys or the network of the real run.
 
 use std::collections::BTreeSet;
 use std::net::ToSocketAddrs;
@@ -31,8 +34,17 @@ fn field(path: &Path, field: impl Into<String>, expected: impl Into<String>) -> 
     }
 }
 
-/// Every check of the module docs, for the experiment `config` read from `path`.
-pub fn check(config: &ExperimentConfig, path: &Path, prompts: &PromptSet) -> Result<(), ConfigError> {
+/// Which checks to make.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Checks {
+    /// Files only: prompts, the images root, `onnx:` followers (a dry run).
+    Files,
+    /// Files, API key variables and endpoints (before a run).
+    Everything,
+}
+
+/// The checks of the module docs, for the experiment `config` read from `path`.
+pub fn check(config: &ExperimentConfig, path: &Path, prompts: &PromptSet, checks: Checks) -> Result<(), ConfigError> {
     let reverie = config.run.dataset == super::config::DatasetName::Reverie;
     let settings = config.flexvln();
     let llm = &config.llm;
@@ -71,7 +83,8 @@ pub fn check(config: &ExperimentConfig, path: &Path, prompts: &PromptSet) -> Res
         .filter_map(|r| llm.model_for_role(r))
         .collect();
     let mut probed = BTreeSet::new();
-    for key in keys {
+    let everything = checks == Checks::Everything;
+    for key in keys.into_iter().filter(|_| everything) {
         let Some(m) = llm.models.get(key) else { continue };
         if let Some(var) = m.resolved_key_env() {
             if std::env::var(&var).map(|v| v.is_empty()).unwrap_or(true) {
@@ -129,7 +142,7 @@ pub fn check(config: &ExperimentConfig, path: &Path, prompts: &PromptSet) -> Res
                     }
                 }
                 FollowerSpec::Http(url) => {
-                    if probed.insert(url.clone()) {
+                    if everything && probed.insert(url.clone()) {
                         reachable(url).map_err(|why| {
                             field(
                                 path,

@@ -390,7 +390,12 @@ pub fn prepare(
     };
     check_limiters(&config.llm)?;
     // Mistakes that would fail every episode, before the directory is claimed.
-    super::preflight::check(&config, &opts.config, &shared.prompts)?;
+    super::preflight::check(
+        &config,
+        &opts.config,
+        &shared.prompts,
+        super::preflight::Checks::Everything,
+    )?;
 
     let dir = if opts.resume {
         RunDir::open(&opts.out, DirKind::Run)?

@@ -946,7 +946,8 @@ pub fn plan_table(rows: &[PlanRow]) -> String {
 }
 
 /// Expand the sweep and, unless `dry_run`, run it. A dry run checks everything that can be
-/// checked without calling a model (files, keys, values, roles, models, prompts, endpoints,
+/// checked without calling a model or the network (files, keys, values, roles, models, prompt
+/// files, the images root, `onnx:` follower files,
 /// the shared limiters) and writes nothing.
 pub fn plan(root: &DataRoot, opts: &SweepOptions) -> Result<(Sweep, Vec<PlanRow>), SweepError> {
     let sweep = Sweep::load(&opts.file)?;
@@ -982,7 +983,7 @@ pub fn plan(root: &DataRoot, opts: &SweepOptions) -> Result<(Sweep, Vec<PlanRow>
         check_base(&sweep.runs, b).map_err(|e| SweepError::Invalid(format!("--base: {e}")))?;
     }
     check_limiters(&sweep.llm)?;
-    preflight(&sweep, &shared)?;
+    preflight(&sweep, &shared, super::preflight::Checks::Files)?;
     Ok((sweep, rows))
 }
 
@@ -996,11 +997,11 @@ fn shared_data(root: &DataRoot, opts: &SweepOptions) -> Result<SharedData, EvalE
 
 /// The setup checks of every run (prompts, images, keys, endpoints, followers), before the
 /// sweep directory is claimed.
-fn preflight(sweep: &Sweep, shared: &SharedData) -> Result<(), SweepError> {
+fn preflight(sweep: &Sweep, shared: &SharedData, checks: super::preflight::Checks) -> Result<(), SweepError> {
     for r in &sweep.runs {
         let shown = PathBuf::from(format!("{} (run `{}`)", sweep.file.display(), r.name));
         let file = r.source.parent().unwrap_or(Path::new(".")).join("(sweep run)");
-        super::preflight::check(&r.config, &file, &shared.prompts).map_err(|e| {
+        super::preflight::check(&r.config, &file, &shared.prompts, checks).map_err(|e| {
             SweepError::Invalid(
                 e.to_string()
                     .replace(&file.display().to_string(), &shown.display().to_string()),
@@ -1031,7 +1032,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
     }
     let mut shared = shared_data(root, opts)?;
     check_limiters(&sweep.llm)?;
-    preflight(&sweep, &shared)?;
+    preflight(&sweep, &shared, super::preflight::Checks::Everything)?;
     let dir = if opts.resume {
         RunDir::open(&opts.out, DirKind::Sweep)?
     } else {
