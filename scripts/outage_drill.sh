@@ -53,7 +53,7 @@ echo "reference: exit 0 in $(($(date +%s) - t0)) s"
 "$bin" eval --config "$work/exp.toml" --out "$work/run" "$@" >"$work/run.out" 2>"$work/run.err" &
 run=$!
 total=$(python3 -c "import json; print(len(json.load(open('$work/reference/manifest.json'))['episodes']))")
-while [ "$(wc -l <"$work/run/episodes.jsonl" 2>/dev/null || echo 0)" -lt $((total / 3)) ]; do sleep 0.2; done
+while [ "$(cat "$work/run/episodes.jsonl" 2>/dev/null | wc -l)" -lt $((total / 3)) ]; do sleep 0.2; done
 stop_mock
 down=$(date +%s)
 echo "endpoint gone at $(wc -l <"$work/run/episodes.jsonl") of $total episodes"
