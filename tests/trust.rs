@@ -789,23 +789,18 @@ fn the_same_episodes_send_the_same_requests_at_any_concurrency_and_a_killed_run_
     wait_lines(&out.join("episodes.jsonl"), 6, Duration::from_secs(60));
     child.kill().unwrap();
     child.wait().unwrap();
-    let killed_at = Instant::now();
-    // Answered (and cached) well before the kill: a 100 ms call is long done 600 ms later.
-    let answered: BTreeSet<String> = server
-        .requests()
-        .into_iter()
-        .filter(|r| r.at + Duration::from_millis(600) < killed_at)
-        .map(|r| r.body.to_string())
-        .collect();
-    assert!(!answered.is_empty());
+    // Sent before the kill: answered and cached, except the calls in flight at the kill (one
+    // per episode in flight: an episode's calls are sequential).
+    let sent: BTreeSet<String> = server.requests().into_iter().map(|r| r.body.to_string()).collect();
+    assert!(!sent.is_empty());
     let before = server.request_count();
     let o = flexvln_at(&data, &["eval", "--resume", out.to_str().unwrap()]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let resumed: Vec<String> = server.requests()[before..].iter().map(|r| r.body.to_string()).collect();
-    let again: Vec<&String> = resumed.iter().filter(|b| answered.contains(*b)).collect();
+    let again: Vec<&String> = resumed.iter().filter(|b| sent.contains(*b)).collect();
     assert!(
-        again.is_empty(),
-        "{} answered calls sent again: {:?}",
+        again.len() <= 3,
+        "{} calls sent before the kill were asked again (at most the 3 in flight may be): {:?}",
         again.len(),
         again.first()
     );
