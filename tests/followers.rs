@@ -480,7 +480,7 @@ fn a_model_behind_the_http_protocol_walks_exactly_as_it_does_in_process() {
 
 #[ignore = "needs the shared data: run scripts/test.sh"]
 #[test]
-fn a_follower_server_that_breaks_the_protocol_fails_the_episode_with_the_reason() {
+fn a_follower_server_that_breaks_the_protocol_is_an_infrastructure_failure_with_the_reason() {
     let data = shared_data();
     // Answers every request with one logit, whatever the candidates.
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
@@ -533,11 +533,14 @@ fn a_follower_server_that_breaks_the_protocol_fails_the_episode_with_the_reason(
         },
     )
     .unwrap();
-    let recs = records(&tmp.path().join("run"));
-    assert_eq!(recs.len(), 6);
-    let errors: Vec<String> = recs.iter().filter_map(|r| r.error.clone()).collect();
+    // A follower server answering nonsense is not the agent's doing: the episodes are not
+    // recorded (nor scored) but listed in failures.jsonl with the reason, for --resume.
+    assert!(records(&tmp.path().join("run")).is_empty());
+    let failures = std::fs::read_to_string(tmp.path().join("run/failures.jsonl")).unwrap();
+    // Six episodes, or five when the circuit breaker (5 in a row) stopped the sixth.
+    assert!((5..=6).contains(&failures.lines().count()), "{failures}");
     assert!(
-        errors.iter().any(|e| e.contains(&url) && e.contains("logits for")),
-        "{errors:?}"
+        failures.contains(&url) && failures.contains("logits for") && failures.contains("\"infrastructure\""),
+        "{failures}"
     );
 }
