@@ -86,6 +86,7 @@ impl Handler<Follow> for OnnxFollowerActor {
                 current: m.current,
                 heading: m.heading,
                 guidance: &m.guidance,
+                guidance_start: m.guidance_start,
                 moves: m.moves,
                 visited: &m.visited,
                 objects_at: &nothing,
@@ -166,6 +167,9 @@ impl Handler<Follow> for HttpFollowerActor {
                 current: m.current,
                 heading: m.heading,
                 instruction: &m.guidance,
+                guidance_start: m.guidance_start,
+                guidance_index: m.guidance_index,
+                keep_map: m.keep_map,
                 moves: m.moves,
             };
             client.step(&m.episode, &at).await.map_err(ModelError::Failed)

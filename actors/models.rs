@@ -208,7 +208,18 @@ pub struct Follow {
     pub scan: String,
     pub current: NodeIx,
     pub heading: f64,
+    /// The text the followers get: the guidance being executed, after the earlier ones when
+    /// guidances are concatenated.
     pub guidance: String,
+    /// Byte offset in `guidance` where the guidance being executed begins.
+    pub guidance_start: usize,
+    /// Which guidance of the episode this is (0, 1, ...): a remote follower is told about
+    /// each new one.
+    pub guidance_index: usize,
+    /// `follower.keep_map`: when false, a remote follower forgets its map at each new
+    /// guidance (in process, `visited` already starts again at the current viewpoint).
+    pub keep_map: bool,
+    /// Moves already made for this guidance.
     pub moves: usize,
     pub visited: Vec<NodeIx>,
 }
@@ -229,6 +240,7 @@ impl Handler<Follow> for FollowerActor {
                 current: m.current,
                 heading: m.heading,
                 guidance: &m.guidance,
+                guidance_start: m.guidance_start,
                 moves: m.moves,
                 visited: &m.visited,
                 objects_at: &objects_at,

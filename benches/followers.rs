@@ -44,6 +44,7 @@ fn main() {
                     current: cur,
                     heading,
                     guidance: &ep.instruction,
+                    guidance_start: 0,
                     moves,
                     visited: &visited,
                     objects_at: &nothing,

@@ -437,6 +437,9 @@ async fn each_model_actor_is_restarted_after_a_crash() {
         current: a,
         heading: 0.0,
         guidance: "Turn right and stop".into(),
+        guidance_start: 0,
+        guidance_index: 0,
+        keep_map: true,
         moves: 0,
         visited: vec![a],
     };

@@ -14,6 +14,13 @@
 //! Every row holds the same blocks in the same order (documented in [`ROW_FEATURES`]); a
 //! model's `meta.json` records its kind, width and vocabulary size, and loading refuses a
 //! model whose width does not match this code.
+//!
+//! **Concatenated guidance** (the paper's "map + multi" default): the text a follower gets is
+//! every guidance so far, joined, and `start` says where the guidance being executed begins.
+//! Its progress features (the clause pointer, words, clauses, expected moves, distance
+//! travelled) are those of that guidance, so a new guidance starts at its own first clause;
+//! the earlier guidances stay in the text as context (their own match block, their words and
+//! clause counts, the distance walked before; and a bag of words for `history`).
 
 use std::collections::HashMap;
 use std::f64::consts::PI;
@@ -24,7 +31,13 @@ use super::world::ScanPlaces;
 use crate::env::{describe_move, geometry, MoveDirection, NavGraph, NodeIx};
 
 /// The feature-extraction version: bump it whenever any feature changes, and retrain.
-pub const FEATURE_VERSION: u32 = 1;
+///
+/// - v1: the clause pointer ran over the whole text, so with concatenated guidance a new
+///   guidance started at clause 0 of the first one; the splitter tried only the first
+///   occurrence of each connective; the vocabulary held function words.
+/// - v2: features of the current guidance, earlier guidances as context (see the module
+///   doc); every connective occurrence is tried; no function words in the vocabulary.
+pub const FEATURE_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -53,14 +66,14 @@ impl ModelKind {
     fn bow_blocks(self) -> usize {
         match self {
             ModelKind::Xmodal => 2,  // current clause, next clause
-            ModelKind::History => 1, // the whole instruction
+            ModelKind::History => 2, // the current guidance, the earlier guidances
             ModelKind::Topo => 2,    // current clause, last clause
         }
     }
 }
 
 /// Names of the per-row features before the model-specific blocks (for `meta.json`).
-pub const ROW_FEATURES: [&str; 45] = [
+pub const ROW_FEATURES: [&str; 53] = [
     "is_stop",
     "sin_turn",
     "cos_turn",
@@ -79,7 +92,8 @@ pub const ROW_FEATURES: [&str; 45] = [
     "unvisited_neighbours",
     "region_change",
     "region_known",
-    // match blocks for S in (current clause, next clause, last clause, whole instruction):
+    // match blocks for S in (current clause, next clause, last clause of the current guidance,
+    // the current guidance, the earlier guidances):
     "cur_dir",
     "cur_obj_dir",
     "cur_obj_at",
@@ -95,12 +109,18 @@ pub const ROW_FEATURES: [&str; 45] = [
     "last_obj_at",
     "last_room",
     "last_region_words",
-    "all_dir",
-    "all_obj_dir",
-    "all_obj_at",
-    "all_room",
-    "all_region_words",
-    // context, the same on every row of a step:
+    "guid_dir",
+    "guid_obj_dir",
+    "guid_obj_at",
+    "guid_room",
+    "guid_region_words",
+    "earlier_dir",
+    "earlier_obj_dir",
+    "earlier_obj_at",
+    "earlier_room",
+    "earlier_region_words",
+    // context, the same on every row of a step (words, clauses, travelled, pointer of the
+    // current guidance):
     "moves",
     "words",
     "clauses",
@@ -108,6 +128,9 @@ pub const ROW_FEATURES: [&str; 45] = [
     "pointer",
     "overshoot",
     "at_start",
+    "earlier_words",
+    "earlier_clauses",
+    "travelled_before",
 ];
 const CONTEXT_EXTRA: [&str; 3] = ["stop_in_cur", "stop_in_next", "expected_moves"];
 const HISTORY_EXTRA: usize = 6 * 3 + 3; // last three move directions, sin/cos of last turn, same-as-last flag
@@ -143,11 +166,12 @@ impl Vocab {
         Ok(Vocab::new(words))
     }
 
-    /// The `size` most frequent content tokens of `texts` (ties by word), for training.
+    /// The `size` most frequent tokens of `texts` that are not function words (ties by
+    /// word), for training.
     pub fn build<'a>(texts: impl Iterator<Item = &'a str>, size: usize) -> Vocab {
         let mut counts: HashMap<String, usize> = HashMap::new();
         for t in texts {
-            for w in text::tokens(t) {
+            for w in text::tokens(t).into_iter().filter(|w| !text::is_function_word(w)) {
                 *counts.entry(w).or_default() += 1;
             }
         }
@@ -173,12 +197,20 @@ impl Vocab {
     }
 }
 
-/// An instruction parsed once and reused for every step.
+/// An instruction parsed once and reused for every step: the guidance being executed and,
+/// with concatenated guidance, the earlier ones before it.
 #[derive(Debug, Clone)]
 pub struct ParsedInstruction {
+    /// Tokens of the current guidance.
     pub words: Vec<String>,
+    /// Clauses of the earlier guidances, then of the current one (at least one).
     pub clauses: Vec<Clause>,
+    /// Index in `clauses` of the current guidance's first clause.
+    pub first: usize,
+    /// The current guidance as one clause.
     all: Clause,
+    /// The earlier guidances as one clause (empty for the first guidance).
+    earlier: Clause,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -204,31 +236,59 @@ impl Clause {
 }
 
 impl ParsedInstruction {
+    /// One instruction (or the first guidance): all of it is current.
     pub fn parse(instruction: &str) -> ParsedInstruction {
-        let words = text::tokens(instruction);
-        let mut clauses: Vec<Clause> = text::clauses(instruction)
-            .iter()
-            .map(|c| Clause::of(text::tokens(c)))
-            .collect();
-        if clauses.is_empty() {
+        ParsedInstruction::parse_at(instruction, 0)
+    }
+
+    /// `text` is every guidance so far, joined; the current one begins at byte `start` (0
+    /// when `text` is a single guidance). The two parts are split into clauses apart, so a
+    /// guidance boundary is always a clause boundary. A `start` past the end or inside a
+    /// character is moved back to the nearest boundary.
+    pub fn parse_at(text: &str, start: usize) -> ParsedInstruction {
+        let mut start = start.min(text.len());
+        while !text.is_char_boundary(start) {
+            start -= 1;
+        }
+        let (before, current) = text.split_at(start);
+        let clauses_of =
+            |t: &str| -> Vec<Clause> { text::clauses(t).iter().map(|c| Clause::of(text::tokens(c))).collect() };
+        let mut clauses = clauses_of(before);
+        let first = clauses.len();
+        clauses.extend(clauses_of(current));
+        if clauses.len() == first {
             clauses.push(Clause::default());
         }
+        let words = text::tokens(current);
         ParsedInstruction {
             all: Clause::of(words.clone()),
+            earlier: Clause::of(text::tokens(before)),
             words,
             clauses,
+            first,
         }
     }
 
-    /// Moves an R2R-style instruction of this length usually takes.
+    /// The current guidance's clauses.
+    pub fn current(&self) -> &[Clause] {
+        &self.clauses[self.first..]
+    }
+
+    /// The earlier guidances' clauses.
+    pub fn earlier(&self) -> &[Clause] {
+        &self.clauses[..self.first]
+    }
+
+    /// Moves an R2R-style instruction of the current guidance's length usually takes.
     pub fn expected_moves(&self) -> f64 {
         (self.words.len() as f64 / 5.5).clamp(2.0, 8.0)
     }
 
-    /// The clause index the agent is probably executing after `moves` moves.
+    /// The clause index (into `clauses`) the agent is probably executing after `moves` moves
+    /// of the current guidance: from the current guidance's first clause to its last.
     pub fn pointer(&self, moves: usize) -> usize {
-        let n = self.clauses.len();
-        ((moves as f64 * n as f64 / self.expected_moves()).floor() as usize).min(n - 1)
+        let n = self.clauses.len() - self.first;
+        self.first + ((moves as f64 * n as f64 / self.expected_moves()).floor() as usize).min(n - 1)
     }
 }
 
@@ -239,9 +299,10 @@ pub struct StepState<'a> {
     pub current: NodeIx,
     /// Heading (radians) the agent faces.
     pub heading: f64,
-    /// Moves already made (for this instruction).
+    /// Moves already made for the current guidance.
     pub moves: usize,
-    /// The trajectory so far, oldest first, ending at `current`.
+    /// The trajectory so far (the map: all guidances when it is kept), oldest first, ending
+    /// at `current`; its last `moves` moves are the current guidance's.
     pub visited: &'a [NodeIx],
 }
 
@@ -310,8 +371,12 @@ impl FeatureSpec {
         let empty = Clause::default();
         let next = ins.clauses.get(k + 1).unwrap_or(&empty);
         let last = ins.clauses.last().unwrap_or(&empty);
-        let texts: [&Clause; 4] = [cur, next, last, &ins.all];
-        let travelled = g.path_length(s.visited);
+        let texts: [&Clause; 5] = [cur, next, last, &ins.all, &ins.earlier];
+        // The current guidance's moves are the last `moves` of the trajectory.
+        let split = s.visited.len().saturating_sub(s.moves + 1);
+        let travelled = g.path_length(&s.visited[split..]);
+        let travelled_before = g.path_length(&s.visited[..(split + 1).min(s.visited.len())]);
+        let n_current = ins.current().len();
         let expected = ins.expected_moves();
         let previous = s.visited.len().checked_sub(2).map(|i| s.visited[i]);
         for (r, target) in targets.iter().enumerate() {
@@ -397,11 +462,14 @@ impl FeatureSpec {
             // Context.
             put(row, s.moves as f64 / 6.0);
             put(row, ins.words.len() as f64 / 40.0);
-            put(row, ins.clauses.len() as f64 / 8.0);
+            put(row, n_current as f64 / 8.0);
             put(row, travelled / 15.0);
-            put(row, k as f64 / ins.clauses.len() as f64);
+            put(row, (k - ins.first) as f64 / n_current as f64);
             put(row, (s.moves as f64 - expected) / 3.0);
             put(row, (s.moves == 0) as u8 as f64);
+            put(row, ins.earlier.tokens.len() as f64 / 40.0);
+            put(row, ins.earlier().len() as f64 / 8.0);
+            put(row, travelled_before / 15.0);
             put(row, cur.stop as u8 as f64);
             put(row, next.stop as u8 as f64);
             put(row, expected / 8.0);
@@ -450,7 +518,7 @@ impl FeatureSpec {
             let v = self.vocab.len();
             let blocks: Vec<&[String]> = match self.kind {
                 ModelKind::Xmodal => vec![&cur.tokens, &next.tokens],
-                ModelKind::History => vec![&ins.words],
+                ModelKind::History => vec![&ins.words, &ins.earlier.tokens],
                 ModelKind::Topo => vec![&cur.tokens, &last.tokens],
             };
             for b in blocks {
@@ -585,11 +653,56 @@ pub fn feature_names(spec: &FeatureSpec) -> Vec<String> {
     }
     let blocks: &[&str] = match spec.kind {
         ModelKind::Xmodal => &["cur", "next"],
-        ModelKind::History => &["all"],
+        ModelKind::History => &["guid", "earlier"],
         ModelKind::Topo => &["cur", "last"],
     };
     for b in blocks {
         names.extend(spec.vocab.words.iter().map(|w| format!("bow_{b}_{w}")));
     }
     names
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn words(c: &Clause) -> String {
+        c.tokens.join(" ")
+    }
+
+    #[test]
+    fn a_new_guidance_starts_at_its_own_first_clause_with_the_earlier_ones_as_context() {
+        let first = "Go forward past the table, turn left at the door.";
+        let second = "Go up the stairs and stop at the lamp.";
+        let text = format!("{first} {second}");
+        let ins = ParsedInstruction::parse_at(&text, first.len() + 1);
+        // The second guidance's first clause at its first move (v1 pointed at clause 0 of
+        // the whole text: "go forward past the table").
+        assert_eq!(words(&ins.clauses[ins.pointer(0)]), "go up the stair");
+        assert_eq!(ins.pointer(0), ins.first);
+        assert_eq!(ins.first, 2);
+        // It runs through the current guidance only, and ends at its last clause.
+        assert_eq!(words(&ins.clauses[ins.pointer(99)]), "stop at the lamp");
+        assert_eq!(ins.current().len(), 2);
+        assert_eq!(ins.earlier().len(), 2);
+        // Progress is that of the current guidance; the earlier words stay as context.
+        assert_eq!(ins.words, text::tokens(second));
+        assert_eq!(ins.earlier.tokens, text::tokens(first));
+        assert_eq!(ins.expected_moves(), ParsedInstruction::parse(second).expected_moves());
+        // A single guidance is all current; offsets past the end or inside a character are
+        // moved back to a boundary.
+        let one = ParsedInstruction::parse(&text);
+        assert_eq!((one.first, one.pointer(0)), (0, 0));
+        assert_eq!(ParsedInstruction::parse_at(&text, 10_000).first, 4);
+        let accented = "Go past the café. Stop.";
+        let at = accented.find('é').unwrap() + 1; // inside the two bytes of é
+        assert_eq!(ParsedInstruction::parse_at(accented, at).first, 1);
+    }
+
+    #[test]
+    fn function_words_stay_out_of_the_vocabulary() {
+        let v = Vocab::build(["Walk to the door and turn left at the table."].into_iter(), 10);
+        assert!(!v.words.iter().any(|w| ["the", "to", "and", "at"].contains(&w.as_str())));
+        assert!(v.words.contains(&"left".to_string()) && v.words.contains(&"door".to_string()));
+    }
 }

@@ -178,13 +178,15 @@ impl FollowerModel {
     }
 }
 
-/// A trained model as a pipeline [`Follower`]: parses each new guidance once, builds the
-/// step's rows, scores them, and returns logits over the neighbours and stop.
+/// A trained model as a pipeline [`Follower`]: parses each new guidance once (the text of
+/// all guidances so far and where the current one begins), builds the step's rows, scores
+/// them, and returns logits over the neighbours and stop.
 pub struct OnnxFollower {
     name: String,
     model: FollowerModel,
     world: Arc<FollowerWorld>,
-    parsed: HashMap<String, Arc<ParsedInstruction>>,
+    /// Parsed guidance text per (text, byte offset of the current guidance).
+    parsed: HashMap<(String, usize), Arc<ParsedInstruction>>,
 }
 
 impl OnnxFollower {
@@ -213,8 +215,8 @@ impl Follower for OnnxFollower {
         }
         let ins = self
             .parsed
-            .entry(input.guidance.to_string())
-            .or_insert_with(|| Arc::new(ParsedInstruction::parse(input.guidance)))
+            .entry((input.guidance.to_string(), input.guidance_start))
+            .or_insert_with(|| Arc::new(ParsedInstruction::parse_at(input.guidance, input.guidance_start)))
             .clone();
         let state = StepState {
             graph: input.graph,

@@ -39,6 +39,46 @@ pub fn stem(w: &str) -> String {
     w.to_string()
 }
 
+/// Function words: they carry nothing for a bag of words (the vocabulary leaves them out;
+/// feature version 1 spent its most frequent slots on "the", "and", "to", "of").
+pub fn is_function_word(w: &str) -> bool {
+    matches!(
+        w,
+        "the"
+            | "a"
+            | "an"
+            | "and"
+            | "to"
+            | "of"
+            | "on"
+            | "in"
+            | "at"
+            | "your"
+            | "you"
+            | "then"
+            | "with"
+            | "by"
+            | "it"
+            | "is"
+            | "that"
+            | "from"
+            | "for"
+            | "this"
+            | "there"
+            | "will"
+            | "be"
+            | "are"
+            | "its"
+            | "as"
+            | "so"
+            | "which"
+            | "should"
+            | "if"
+            | "or"
+            | "i"
+    )
+}
+
 /// Words too common to say anything about a place.
 pub fn is_stopword(w: &str) -> bool {
     matches!(
@@ -134,41 +174,72 @@ pub fn is_stopword(w: &str) -> bool {
 }
 
 /// Split an instruction into clauses: sentences, then `,`/`;`, then the connectives
-/// "and then", "then", "and" when what follows starts a new action.
+/// "and then", "then", "and" where what follows starts a new action.
 ///
-/// Feature version 1 (what the shipped models were trained on) looks only at the *first*
-/// occurrence of each connective in a piece: "past the table and chairs and turn left" stays
-/// one clause, because the first " and " is not followed by an action; and a piece that
-/// starts with "then" keeps it. Changing this changes the features: bump
-/// `FEATURE_VERSION` and retrain.
+/// Feature version 2: every occurrence of a connective is tried ("past the table and chairs
+/// and turn left" splits at the second " and "), and a clause that starts with a connective
+/// ("..., then wait") loses it. (Version 1 tried only the first occurrence of each
+/// connective in a piece, and kept a leading "then".) Changing this changes the features:
+/// bump `FEATURE_VERSION` and retrain.
 pub fn clauses(text: &str) -> Vec<String> {
     let lower = text.to_ascii_lowercase();
+    clause_spans(text)
+        .into_iter()
+        .map(|(a, b)| lower[a..b].to_string())
+        .collect()
+}
+
+/// The clauses of [`clauses`] as byte ranges of `text` (trimmed, connectives left out), so
+/// that a caller can cut the original text at clause boundaries.
+pub fn clause_spans(text: &str) -> Vec<(usize, usize)> {
+    // ASCII lower-casing keeps every byte offset.
+    let lower = text.to_ascii_lowercase();
     let mut out = Vec::new();
+    let mut piece_start = 0usize;
     for piece in lower.split(['.', ',', ';', '!', '?', '\n']) {
-        let mut rest = piece.trim();
-        while !rest.is_empty() {
+        let base = piece_start;
+        piece_start += piece.len() + 1;
+        let mut at = 0usize; // offset of the rest within the piece
+        loop {
+            let rest = &piece[at..];
             let cut = [" and then ", " then ", " and "]
                 .iter()
-                .filter_map(|c| rest.find(c).map(|i| (i, c.len())))
+                .flat_map(|c| rest.match_indices(c).map(move |(i, _)| (i, c.len())))
                 .filter(|&(i, n)| starts_action(&rest[i + n..]))
                 .min_by_key(|&(i, _)| i);
-            match cut {
-                Some((i, n)) => {
-                    let head = rest[..i].trim();
-                    if !head.is_empty() {
-                        out.push(head.to_string());
-                    }
-                    rest = rest[i + n..].trim();
-                }
-                None => {
-                    out.push(rest.to_string());
-                    break;
-                }
+            let (head_end, next) = match cut {
+                Some((i, n)) => (at + i, Some(at + i + n)),
+                None => (piece.len(), None),
+            };
+            if let Some(span) = trimmed(piece, at, head_end) {
+                out.push((base + span.0, base + span.1));
+            }
+            match next {
+                Some(n) => at = n,
+                None => break,
             }
         }
     }
-    out.retain(|c| c.chars().any(|ch| ch.is_ascii_alphanumeric()));
     out
+}
+
+/// `piece[a..b]` without surrounding blanks and a leading connective, if anything is left.
+fn trimmed(piece: &str, a: usize, b: usize) -> Option<(usize, usize)> {
+    let s = &piece[a..b];
+    let lead = s.len() - s.trim_start().len();
+    let mut a = a + lead;
+    let b = a + piece[a..b].trim_end().len();
+    for c in ["and then ", "then ", "and "] {
+        if piece[a..b].starts_with(c) {
+            a += c.len();
+            a += piece[a..b].len() - piece[a..b].trim_start().len();
+            break;
+        }
+    }
+    piece[a..b]
+        .chars()
+        .any(|ch| ch.is_ascii_alphanumeric())
+        .then_some((a, b))
 }
 
 const ACTION_VERBS: [&str; 22] = [
@@ -295,14 +366,20 @@ mod tests {
                 "walk past the table",
                 "turn left",
                 "stop at the door",
-                "then wait",
+                "wait",
                 "go up the stairs",
                 "stop"
             ]
         );
-        // Version-1 behaviour the models were trained on: only the first " and " is tried.
+        // Every " and " is tried (version 1 tried only the first, and kept this one clause).
         let c = clauses("Walk past the table and chairs and turn left.");
-        assert_eq!(c, vec!["walk past the table and chairs and turn left"]);
+        assert_eq!(c, vec!["walk past the table and chairs", "turn left"]);
+        // A leading connective goes; the spans cut the original text.
+        let text = "Then go up the stairs, and turn right and then stop.";
+        let spans = clause_spans(text);
+        let pieces: Vec<&str> = spans.iter().map(|&(a, b)| &text[a..b]).collect();
+        assert_eq!(pieces, vec!["go up the stairs", "turn right", "stop"]);
+        assert!(clauses(" , . ; ").is_empty());
     }
 
     #[test]

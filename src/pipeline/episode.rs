@@ -589,10 +589,14 @@ impl Runner<'_> {
             guidances.push(guidance.clone());
             // Step 4: face the chosen direction, then follow.
             heading = geometry::wrap_tau(heading + sector_offset(direction));
-            let follow_text = if cfg.follower.concat_guidances {
-                guidances.join(" ")
+            // With concatenated guidance the followers get every guidance so far and where
+            // this one begins, so that they start it at its own first clause.
+            let (follow_text, guidance_start) = if cfg.follower.concat_guidances {
+                let text = guidances.join(" ");
+                let start = text.len() - guidance.len();
+                (text, start)
             } else {
-                guidance.clone()
+                (guidance.clone(), 0)
             };
             if !cfg.follower.keep_map {
                 visited = vec![cur];
@@ -605,6 +609,9 @@ impl Runner<'_> {
                     current: cur,
                     heading,
                     guidance: follow_text.clone(),
+                    guidance_start,
+                    guidance_index: guidances.len() - 1,
+                    keep_map: cfg.follower.keep_map,
                     moves: m,
                     visited: visited.clone(),
                 };
@@ -683,6 +690,9 @@ impl Runner<'_> {
                 current: cur,
                 heading,
                 guidance: self.ep.instruction.clone(),
+                guidance_start: 0,
+                guidance_index: 0,
+                keep_map: true,
                 moves: m,
                 visited: visited.clone(),
             };

@@ -99,12 +99,24 @@ pub struct FollowerInput<'a> {
     pub heading: f64,
     /// The guidance being executed (with the "all guidances" option: all so far, joined).
     pub guidance: &'a str,
+    /// Byte offset in `guidance` where the guidance being executed begins (0 unless earlier
+    /// guidances come before it); a new guidance starts at its own first clause.
+    pub guidance_start: usize,
     /// Moves already made for this guidance.
     pub moves: usize,
     /// Viewpoints visited in the episode (the topological map, when kept).
     pub visited: &'a [NodeIx],
     /// Names of the objects annotated within 3 m of a viewpoint.
     pub objects_at: &'a dyn Fn(NodeIx) -> Vec<String>,
+}
+
+/// `text[start..]`, with `start` clamped to the text and moved back to a char boundary.
+pub fn current_guidance(text: &str, start: usize) -> &str {
+    let mut start = start.min(text.len());
+    while !text.is_char_boundary(start) {
+        start -= 1;
+    }
+    &text[start..]
 }
 
 /// A follower model: the built-in one here, trained or remote ones elsewhere.
@@ -196,7 +208,8 @@ impl Follower for KeywordFollower {
 
     fn propose(&mut self, input: &FollowerInput<'_>) -> Result<Proposal, String> {
         let g = input.graph;
-        let parts = clauses(input.guidance);
+        // The guidance being executed (earlier guidances, if given, come before it).
+        let parts = clauses(current_guidance(input.guidance, input.guidance_start));
         // Each move works through one clause; the last one may be a "stop ..." clause.
         let k = input.moves.min(parts.len().saturating_sub(1));
         let clause = parts.get(k).map(String::as_str).unwrap_or("");
