@@ -6,19 +6,26 @@
 //! | request                                  | body                                         | reply                           |
 //! |------------------------------------------|----------------------------------------------|---------------------------------|
 //! | `POST {base}/sessions`                   | [`StartSession`] `{episode, scan, viewpoint, heading}` | [`SessionStarted`] `{session}` |
-//! | `PUT {base}/sessions/{id}/instruction`   | [`SetInstruction`] `{instruction}`           | `{}`                            |
+//! | `PUT {base}/sessions/{id}/instruction`   | [`SetInstruction`] `{instruction, start, reset_map}` | `{}`                    |
 //! | `POST {base}/sessions/{id}/step`         | [`StepRequest`] `{viewpoint, heading, moves, candidates: [{viewpoint, heading, elevation, distance}]}` | [`StepReply`] `{logits: [one per candidate], stop}` |
 //! | `DELETE {base}/sessions/{id}`            | —                                            | `{}`                            |
 //!
 //! Headings and elevations are radians in the simulator convention (heading clockwise from
 //! +y); `heading` of a candidate is absolute, `distance` metres. The instruction is every
 //! guidance so far, joined (or the dataset instruction in follower-only runs); it is sent
-//! again whenever it changes. A reply that is not JSON, or has a logit count different from
-//! the candidate count, or a non-finite logit, fails the step with the server's URL named.
+//! at each new guidance, with `start`, where the guidance to execute now begins in it (in
+//! characters: Unicode code points, Python's `str` indices), and `reset_map`: true when the
+//! experiment does not keep the map across guidances (`follower.keep_map = false`), so the
+//! server forgets the trajectory it has seen and starts a new map at the next step's
+//! viewpoint. Both fields may be left out (`0` and `false`: what a client before them sent),
+//! and a server that does not know them may ignore them. A reply that is not JSON, or has a
+//! logit count different from the candidate count, or a non-finite logit, fails the step
+//! with the server's URL named.
 //!
-//! [`serve`] (which also answers `GET {base}/sessions` with `{open}`) is a reference server that runs one of flexvln's own models behind the
-//! protocol (`flexvln follower serve`); the tests use it, and it is a template for wrapping
-//! another model.
+//! [`serve`] is a reference server that runs one of flexvln's own models behind the protocol
+//! (`flexvln follower serve`); the tests use it, and it is a template for wrapping another
+//! model. It also answers `GET {base}/sessions` with `{open, sessions: [ids]}` and
+//! `GET {base}/sessions/{id}` with what it keeps of a session ([`SessionState`]).
 
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -46,7 +53,27 @@ pub struct SessionStarted {
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct SetInstruction {
+    /// Every guidance so far, joined (or one instruction).
     pub instruction: String,
+    /// Where the guidance to execute now begins in `instruction`, in characters (Unicode
+    /// code points); 0, the default, is the whole text.
+    #[serde(default)]
+    pub start: usize,
+    /// Forget the trajectory (the map) before this guidance: the experiment does not keep
+    /// the map across guidances. Default false.
+    #[serde(default)]
+    pub reset_map: bool,
+}
+
+/// What the reference server keeps of a session (`GET {base}/sessions/{id}`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SessionState {
+    pub scan: String,
+    /// The viewpoints of its map, oldest first.
+    pub trajectory: Vec<String>,
+    pub instruction: String,
+    /// In characters, as sent.
+    pub start: usize,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -114,17 +141,31 @@ pub struct StepAt<'a> {
     pub start: NodeIx,
     pub current: NodeIx,
     pub heading: f64,
-    /// Every guidance so far, joined (re-sent when it changes).
+    /// Every guidance so far, joined (sent at each new guidance).
     pub instruction: &'a str,
+    /// Byte offset in `instruction` where the current guidance begins.
+    pub guidance_start: usize,
+    /// Which guidance of the episode this is (0, 1, ...).
+    pub guidance_index: usize,
+    /// Whether the map is kept across guidances; if not, a new guidance resets it.
+    pub keep_map: bool,
     /// Moves already made for the current guidance.
     pub moves: usize,
+}
+
+/// What the client last told a session.
+#[derive(Debug, Clone)]
+struct Sent {
+    session: String,
+    /// `None` until the first instruction.
+    guidance: Option<(usize, String, usize)>,
 }
 
 /// The client side: one remote session per episode.
 pub struct HttpFollowerClient {
     base: String,
     client: reqwest::Client,
-    sessions: Mutex<HashMap<String, (String, String)>>,
+    sessions: Mutex<HashMap<String, Sent>>,
 }
 
 impl HttpFollowerClient {
@@ -202,6 +243,9 @@ impl HttpFollowerClient {
             current,
             heading,
             instruction,
+            guidance_start,
+            guidance_index,
+            keep_map,
             moves,
         } = *at;
         let known = self
@@ -210,7 +254,7 @@ impl HttpFollowerClient {
             .unwrap_or_else(|p| p.into_inner())
             .get(episode)
             .cloned();
-        let (session, sent) = match known {
+        let mut sent = match known {
             Some(s) => s,
             None => {
                 let start = StartSession {
@@ -220,24 +264,38 @@ impl HttpFollowerClient {
                     heading,
                 };
                 let r: SessionStarted = self.call(reqwest::Method::POST, "/sessions", Some(&start)).await?;
-                (r.session, String::new())
+                Sent {
+                    session: r.session,
+                    guidance: None,
+                }
             }
         };
-        if sent != instruction {
+        let session = sent.session.clone();
+        let new_guidance = sent.guidance.as_ref().is_none_or(|(i, _, _)| *i != guidance_index);
+        let changed = sent
+            .guidance
+            .as_ref()
+            .is_none_or(|(_, text, start)| text != instruction || *start != guidance_start);
+        if new_guidance || changed {
+            let start = crate::agent::flexvln::follower::current_guidance(instruction, guidance_start);
+            let start = instruction[..instruction.len() - start.len()].chars().count();
             let _: serde_json::Value = self
                 .call(
                     reqwest::Method::PUT,
                     &format!("/sessions/{session}/instruction"),
                     Some(&SetInstruction {
                         instruction: instruction.to_string(),
+                        start,
+                        reset_map: new_guidance && !keep_map,
                     }),
                 )
                 .await?;
+            sent.guidance = Some((guidance_index, instruction.to_string(), guidance_start));
         }
         self.sessions
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .insert(episode.to_string(), (session.clone(), instruction.to_string()));
+            .insert(episode.to_string(), sent);
         let req = StepRequest {
             viewpoint: g.id(current).to_string(),
             heading,
@@ -258,7 +316,7 @@ impl HttpFollowerClient {
     /// Close `episode`'s session, if one was opened.
     pub async fn end(&self, episode: &str) -> Result<(), String> {
         let known = self.sessions.lock().unwrap_or_else(|p| p.into_inner()).remove(episode);
-        if let Some((session, _)) = known {
+        if let Some(Sent { session, .. }) = known {
             let _: serde_json::Value = self
                 .call::<(), _>(reqwest::Method::DELETE, &format!("/sessions/{session}"), None)
                 .await?;
@@ -279,6 +337,9 @@ struct ServerSession {
     scan: String,
     trajectory: Vec<NodeIx>,
     instruction: String,
+    /// Where the current guidance begins in `instruction`: bytes, and characters as sent.
+    start: usize,
+    start_chars: usize,
 }
 
 /// What the reference server keeps: the model and the open sessions.
@@ -289,7 +350,8 @@ struct ServerState {
 }
 
 /// Serve `model` behind the protocol on `listener` until the process ends. Sessions are
-/// kept in memory; a step's viewpoint is appended to the session's trajectory when it moved.
+/// kept in memory; a step's viewpoint is appended to the session's trajectory when it moved
+/// (or when the trajectory is empty: after a `reset_map`).
 ///
 /// Each connection gets its own task (hyper's HTTP/1.1 server on a tokio runtime), so any
 /// number of clients may keep connections alive at once. (The first version used tiny_http,
@@ -403,6 +465,8 @@ fn route(
                     scan: s.scan,
                     trajectory: vec![start],
                     instruction: String::new(),
+                    start: 0,
+                    start_chars: 0,
                 },
             );
             Ok(serde_json::json!({ "session": id }))
@@ -411,7 +475,28 @@ fn route(
             let s: SetInstruction =
                 serde_json::from_value(parse("instruction")?).map_err(|e| (400, format!("instruction: {e}")))?;
             let sess = sessions.get_mut(*id).ok_or((404, format!("no session {id}")))?;
+            let chars = s.instruction.chars().count();
+            if s.start > chars {
+                return Err((
+                    400,
+                    format!(
+                        "instruction: field `start`: {} is past the end of the instruction ({chars} characters)",
+                        s.start
+                    ),
+                ));
+            }
+            sess.start = s
+                .instruction
+                .char_indices()
+                .nth(s.start)
+                .map(|(i, _)| i)
+                .unwrap_or(s.instruction.len());
+            sess.start_chars = s.start;
             sess.instruction = s.instruction;
+            if s.reset_map {
+                // A new map from the next step's viewpoint on (follower.keep_map = false).
+                sess.trajectory.clear();
+            }
             Ok(serde_json::json!({}))
         }
         (&Method::POST, ["sessions", id, "step"]) => {
@@ -424,6 +509,7 @@ fn route(
             if sess.trajectory.last() != Some(&cur) {
                 sess.trajectory.push(cur);
             }
+
             let nothing = |_: NodeIx| Vec::new();
             let input = FollowerInput {
                 scan: &sess.scan,
@@ -431,6 +517,7 @@ fn route(
                 current: cur,
                 heading: s.heading,
                 guidance: &sess.instruction,
+                guidance_start: sess.start,
                 moves: s.moves,
                 visited: &sess.trajectory,
                 objects_at: &nothing,
@@ -449,7 +536,22 @@ fn route(
                 .collect();
             Ok(serde_json::json!({ "logits": logits, "stop": p.stop }))
         }
-        (&Method::GET, ["sessions"]) => Ok(serde_json::json!({ "open": sessions.len() })),
+        (&Method::GET, ["sessions"]) => {
+            let mut ids: Vec<&String> = sessions.keys().collect();
+            ids.sort();
+            Ok(serde_json::json!({ "open": sessions.len(), "sessions": ids }))
+        }
+        (&Method::GET, ["sessions", id]) => {
+            let sess = sessions.get(*id).ok_or((404, format!("no session {id}")))?;
+            let g = &graphs[&sess.scan];
+            let state = SessionState {
+                scan: sess.scan.clone(),
+                trajectory: sess.trajectory.iter().map(|&n| g.id(n).to_string()).collect(),
+                instruction: sess.instruction.clone(),
+                start: sess.start_chars,
+            };
+            serde_json::to_value(state).map_err(|e| (500, e.to_string()))
+        }
         (&Method::DELETE, ["sessions", id]) => {
             sessions.remove(*id).ok_or((404, format!("no session {id}")))?;
             Ok(serde_json::json!({}))
