@@ -11,6 +11,13 @@ viewpoint, or stop); a softmax over the rows of a step is the policy, trained by
 of the shortest-path teacher on R2R train, then one DAgger round (roll-outs with the model,
 labels from the teacher). Seeds are fixed; numpy and onnx are the only dependencies.
 
+Half of the instructions (--split-share) are rolled out as the pipeline gives guidance: cut
+into 2-3 sub-guidances at clause boundaries, each ending at the ground-truth viewpoint its
+share of the words reaches; the follower gets one at a time after the earlier ones (all so
+far, joined, the current one marked) and keeps its map, as in the paper's "map + multi". Each
+round is validated on R2R val_seen both ways (whole instructions, and split with
+`flexvln follower validate --segmented`), and the round with the best mean SR is kept.
+
 Written per model to <out>/<name>/: model.onnx (input `features` f32 [rows, width], output
 `scores` f32 [rows]), vocab.txt, meta.json, and reference.json (recorded inputs with the
 numpy outputs, which the Rust test compares with ONNX Runtime's).
@@ -196,6 +203,8 @@ def main():
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--dagger", type=int, default=1, help="DAgger rounds after the teacher round")
     ap.add_argument("--limit", type=int, default=None, help="train on the first N instructions only")
+    ap.add_argument("--split-share", type=float, default=0.5,
+                    help="share of instructions rolled out as 2-3 concatenated sub-guidances")
     args = ap.parse_args()
     for name in args.models.split(","):
         cfg = MODELS[name]
@@ -204,12 +213,13 @@ def main():
         out = os.path.join(args.out, name)
         os.makedirs(out, exist_ok=True)
         lim = ["--limit", str(args.limit)] if args.limit else []
+        lim += ["--split-share", str(args.split_share)]
         t0 = time.time()
         run([args.bin, "follower", "dataset", "--kind", name, "--vocab-size", str(cfg["vocab"]), "--noise", "0,0.3",
              "--seed", str(cfg["seed"]), "--out", os.path.join(work, "train0")] + lim)
         vocab = os.path.join(work, "train0", "vocab.txt")
         run([args.bin, "follower", "dataset", "--kind", name, "--vocab", vocab, "--split", "val_seen", "--noise", "0",
-             "--out", os.path.join(work, "val")])
+             "--split-share", str(args.split_share), "--out", os.path.join(work, "val")])
         meta, *train0 = load(os.path.join(work, "train0"))
         _, *val = load(os.path.join(work, "val"))
         width = meta["width"]
@@ -239,10 +249,16 @@ def main():
                 f.write(open(vocab).read())
             write_meta(trial, name, meta, cfg, args, history, None)
             res = json.loads(run([args.bin, "follower", "validate", "--model", trial, "--split", "val_seen"]))
-            history.append({"round": rnd, "val_seen_teacher_forced_accuracy": round(acc, 4), "val_seen": {k: round(res[k], 2) for k in ("sr", "osr", "spl", "ne", "tl", "ndtw") if k in res}})
-            print(f"{name}: round {rnd}: val_seen step accuracy {acc:.4f}, SR {res['sr']:.2f}", flush=True)
-            if best is None or res["sr"] > best[0]:
-                best = (res["sr"], rnd, [w.copy() for w in model.W], [b.copy() for b in model.b])
+            seg = json.loads(run([args.bin, "follower", "validate", "--model", trial, "--split", "val_seen", "--segmented"]))
+            keys = ("sr", "osr", "spl", "ne", "tl", "ndtw")
+            history.append({"round": rnd, "val_seen_teacher_forced_accuracy": round(acc, 4),
+                            "val_seen": {k: round(res[k], 2) for k in keys if k in res},
+                            "val_seen_segmented": {k: round(seg[k], 2) for k in keys + ("subgoal_sr",) if k in seg}})
+            score = (res["sr"] + seg["sr"]) / 2
+            print(f"{name}: round {rnd}: val_seen step accuracy {acc:.4f}, SR {res['sr']:.2f}, "
+                  f"segmented SR {seg['sr']:.2f} (sub-goals {seg['subgoal_sr']:.2f})", flush=True)
+            if best is None or score > best[0]:
+                best = (score, rnd, [w.copy() for w in model.W], [b.copy() for b in model.b])
                 for f in ("model.onnx", "vocab.txt"):
                     with open(os.path.join(trial, f), "rb") as src, open(os.path.join(out, f), "wb") as dst:
                         dst.write(src.read())
@@ -271,7 +287,9 @@ def write_meta(out, name, meta, cfg, args, history, seconds):
         "width": meta["width"],
         "vocab_size": meta["vocab_size"],
         "trained": {
-            "data": "R2R train: shortest-path teacher roll-outs (noise 0 and 0.3), then DAgger rounds (the model's own roll-outs, noise 0.05, teacher labels)",
+            "data": "R2R train: shortest-path teacher roll-outs (noise 0 and 0.3), then DAgger rounds (the model's own roll-outs, noise 0.05, teacher labels); a share of the instructions split into 2-3 concatenated sub-guidances with the map kept",
+            "split_share": args.split_share,
+            "kept_by": "best mean of val_seen SR (whole instructions) and val_seen segmented SR",
             "hidden": cfg["hidden"],
             "seed": cfg["seed"],
             "epochs": args.epochs,

@@ -71,6 +71,12 @@ pub struct DatasetArgs {
     policy: Option<PathBuf>,
     #[arg(long, default_value_t = 15)]
     max_moves: usize,
+    /// The share of instructions rolled out as 2-3 concatenated sub-guidances instead of whole
+    #[arg(long, default_value_t = 0.0)]
+    split_share: f64,
+    /// The move budget of each sub-guidance (the pipeline's follower.max_moves)
+    #[arg(long, default_value_t = 5)]
+    guidance_moves: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// At most this many episodes
@@ -91,6 +97,14 @@ pub struct ValidateArgs {
     split: String,
     #[arg(long, default_value_t = 15)]
     max_moves: usize,
+    /// Give each instruction as 2 or 3 concatenated sub-guidances (alternately), one after the
+    /// other with the map kept, as the pipeline does; also reports the share of sub-guidances
+    /// that ended at their sub-goal
+    #[arg(long)]
+    segmented: bool,
+    /// The move budget of each sub-guidance (with --segmented)
+    #[arg(long, default_value_t = 5)]
+    guidance_moves: usize,
     #[arg(long)]
     limit: Option<usize>,
 }
@@ -156,6 +170,8 @@ pub fn run(cmd: FollowerCommand, root: &DataRoot) -> Result<(), FollowerCliError
                 noise: a.noise.clone(),
                 seed: a.seed,
                 max_moves: a.max_moves,
+                split_share: a.split_share,
+                guidance_moves: a.guidance_moves,
                 policy: policy.as_mut(),
             };
             let summary =
@@ -204,14 +220,26 @@ pub fn run(cmd: FollowerCommand, root: &DataRoot) -> Result<(), FollowerCliError
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
             let mut entries = Vec::with_capacity(episodes.len());
             let mut steps = 0usize;
-            for ep in &episodes {
+            let (mut subgoals, mut reached) = (0usize, 0usize);
+            for (i, ep) in episodes.iter().enumerate() {
                 let g = &ctx.graphs[&ep.scan];
                 let mut driver = Driver::Model {
                     model: &mut model,
                     noise: 0.0,
                 };
-                let r = dataset::rollout(g, &world, &spec, ep, None, &mut driver, a.max_moves, false, &mut rng)
+                let split = if a.segmented {
+                    dataset::segments(&ep.instruction, ep.gt_path.len(), 2 + i % 2)
+                } else {
+                    None
+                };
+                let guidances = dataset::guidances(g, ep, split.as_deref(), a.max_moves, a.guidance_moves);
+                let r = dataset::rollout(g, &world, &spec, ep, &guidances, &mut driver, false, &mut rng)
                     .map_err(FollowerCliError::Other)?;
+                if split.is_some() {
+                    // The sub-goals before the last (the last is the episode's goal, in SR).
+                    subgoals += r.reached.len() - 1;
+                    reached += r.reached[..r.reached.len() - 1].iter().filter(|&&x| x).count();
+                }
                 steps += r.path.len();
                 let traj = r
                     .path
@@ -242,6 +270,11 @@ pub fn run(cmd: FollowerCommand, root: &DataRoot) -> Result<(), FollowerCliError
             let mut j = report.to_json();
             j["model"] = model.meta.name.clone().into();
             j["us_per_step"] = (elapsed.as_secs_f64() * 1e6 / steps.max(1) as f64).into();
+            if a.segmented {
+                j["segmented"] = true.into();
+                j["subgoals"] = subgoals.into();
+                j["subgoal_sr"] = (100.0 * reached as f64 / subgoals.max(1) as f64).into();
+            }
             println!("{}", serde_json::to_string(&j).unwrap_or_default());
             Ok(())
         }

@@ -7,7 +7,17 @@
 //! (stop at the goal); for topo the frontier viewpoint nearest the goal, as DUET's teacher.
 //! With probability `noise` the agent then takes a random move instead (so the data also
 //! holds states off the path, and how to recover from them); with a `policy` it follows the
-//! model being trained (DAgger). Files written to `out/`:
+//! model being trained (DAgger).
+//!
+//! **Split guidance.** The pipeline gives the followers one guidance at a time, each after
+//! the earlier ones (the paper's "map + multi"). So that the models learn that setting, a
+//! share of the roll-outs ([`DatasetOptions::split_share`]) cuts the instruction into 2–3
+//! sub-guidances at clause boundaries ([`segments`]), each ending at the ground-truth
+//! viewpoint that its share of the words reaches along the path: the follower gets the
+//! first, walks (the teacher heads for that sub-goal and stops there), then gets all so far
+//! with the next one current, keeping its map, as `flexvln eval` does.
+//!
+//! Files written to `out/`:
 //!
 //! | file          | content                                                    |
 //! |---------------|------------------------------------------------------------|
@@ -71,18 +81,134 @@ pub enum Driver<'a> {
 pub struct Rollout {
     pub path: Vec<NodeIx>,
     pub steps: Vec<(StepRows, Option<usize>)>,
+    /// Per guidance: whether the walk stopped at that guidance's goal (when known).
+    pub reached: Vec<bool>,
 }
 
-/// Walk one episode with `spec`'s features. `goal` is needed for the teacher and labels.
+/// A sub-guidance of an instruction cut at clause boundaries.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    /// Its text (a sentence of the original's clauses).
+    pub text: String,
+    /// The index in the ground-truth path where it ends.
+    pub end: usize,
+}
+
+/// Cut `instruction` into `parts` sub-guidances (fewer when it has fewer clauses or the path
+/// fewer moves; `None` below two) at the clause boundaries nearest equal shares of its
+/// words, and align each with the path viewpoint reached by the same share of its
+/// `path_len - 1` moves (at least one move each). The alignment is a proportional guess:
+/// R2R has no sub-instruction annotations here.
+pub fn segments(instruction: &str, path_len: usize, parts: usize) -> Option<Vec<Segment>> {
+    let spans = super::text::clause_spans(instruction);
+    let moves = path_len.checked_sub(1)?;
+    let parts = parts.min(spans.len()).min(moves);
+    if parts < 2 {
+        return None;
+    }
+    let words: Vec<usize> = spans
+        .iter()
+        .map(|&(a, b)| super::text::tokens(&instruction[a..b]).len().max(1))
+        .collect();
+    let total: usize = words.iter().sum();
+    let mut cum = vec![0.0f64];
+    for w in &words {
+        cum.push(cum.last().copied().unwrap_or(0.0) + *w as f64 / total as f64);
+    }
+    let c = spans.len();
+    // Clause index where each part begins.
+    let mut begins = vec![0usize];
+    for j in 1..parts {
+        let lo = begins[j - 1] + 1;
+        let hi = c - (parts - j);
+        let target = j as f64 / parts as f64;
+        let best = (lo..=hi)
+            .min_by(|&a, &b| (cum[a] - target).abs().total_cmp(&(cum[b] - target).abs()))
+            .unwrap_or(lo);
+        begins.push(best);
+    }
+    let mut out = Vec::with_capacity(parts);
+    let mut prev_end = 0usize;
+    for j in 0..parts {
+        let first = begins[j];
+        let last = begins.get(j + 1).map(|&b| b - 1).unwrap_or(c - 1);
+        let mut text = instruction[spans[first].0..spans[last].1].trim().to_string();
+        if !text.ends_with(['.', '!', '?']) {
+            text.push('.');
+        }
+        if let Some(f) = text.get(..1) {
+            let up = f.to_ascii_uppercase();
+            text.replace_range(..1, &up);
+        }
+        let end = if j + 1 == parts {
+            moves
+        } else {
+            ((cum[last + 1] * moves as f64).round() as usize).clamp(prev_end + 1, moves - (parts - 1 - j))
+        };
+        prev_end = end;
+        out.push(Segment { text, end });
+    }
+    Some(out)
+}
+
+/// One guidance of a roll-out: the text the follower gets (every guidance so far, joined as
+/// the pipeline joins them), where the current one begins, its goal and its move budget.
+#[derive(Debug, Clone)]
+pub struct Guidance {
+    pub text: String,
+    pub start: usize,
+    pub goal: Option<NodeIx>,
+    pub max_moves: usize,
+}
+
+/// The guidances of an episode: the whole instruction, or its segments concatenated.
+pub fn guidances(
+    g: &NavGraph,
+    ep: &Episode,
+    split: Option<&[Segment]>,
+    max_moves: usize,
+    guidance_moves: usize,
+) -> Vec<Guidance> {
+    let goal = ep.gt_path.last().and_then(|v| g.ix(v));
+    match split {
+        None => vec![Guidance {
+            text: ep.instruction.clone(),
+            start: 0,
+            goal,
+            max_moves,
+        }],
+        Some(parts) => {
+            let mut text = String::new();
+            parts
+                .iter()
+                .map(|p| {
+                    if !text.is_empty() {
+                        text.push(' ');
+                    }
+                    let start = text.len();
+                    text.push_str(&p.text);
+                    Guidance {
+                        text: text.clone(),
+                        start,
+                        goal: ep.gt_path.get(p.end).and_then(|v| g.ix(v)),
+                        max_moves: guidance_moves,
+                    }
+                })
+                .collect()
+        }
+    }
+}
+
+/// Walk one episode with `spec`'s features, one guidance after the other (the map kept);
+/// each guidance's `goal` is needed for the teacher and labels.
 #[allow(clippy::too_many_arguments)]
 pub fn rollout(
     g: &NavGraph,
     world: &FollowerWorld,
     spec: &FeatureSpec,
     ep: &Episode,
-    goal: Option<NodeIx>,
+    guidances: &[Guidance],
     driver: &mut Driver<'_>,
-    max_moves: usize,
     record: bool,
     rng: &mut impl Rng,
 ) -> Result<Rollout, String> {
@@ -92,10 +218,39 @@ pub fn rollout(
     let start = g
         .ix(&ep.start)
         .ok_or_else(|| format!("{}: start {} not in the graph", ep.instr_id, ep.start))?;
-    let ins = ParsedInstruction::parse(&ep.instruction);
     let (mut cur, mut heading) = (start, ep.heading);
     let mut path = vec![start];
     let mut steps = Vec::new();
+    let mut reached = Vec::new();
+    for guidance in guidances {
+        let ins = ParsedInstruction::parse_at(&guidance.text, guidance.start);
+        let (goal, max_moves) = (guidance.goal, guidance.max_moves);
+        let (c, h) = walk_guidance(
+            g, places, spec, &ins, goal, driver, max_moves, record, rng, cur, heading, &mut path, &mut steps,
+        )?;
+        (cur, heading) = (c, h);
+        reached.push(goal == Some(cur));
+    }
+    Ok(Rollout { path, steps, reached })
+}
+
+/// One guidance of [`rollout`]: until a stop or `max_moves` moves; the position reached.
+#[allow(clippy::too_many_arguments)]
+fn walk_guidance(
+    g: &NavGraph,
+    places: &super::world::ScanPlaces,
+    spec: &FeatureSpec,
+    ins: &ParsedInstruction,
+    goal: Option<NodeIx>,
+    driver: &mut Driver<'_>,
+    max_moves: usize,
+    record: bool,
+    rng: &mut impl Rng,
+    mut cur: NodeIx,
+    mut heading: f64,
+    path: &mut Vec<NodeIx>,
+    steps: &mut Vec<(StepRows, Option<usize>)>,
+) -> Result<(NodeIx, f64), String> {
     for moves in 0..=max_moves {
         let state = StepState {
             graph: g,
@@ -103,9 +258,9 @@ pub fn rollout(
             current: cur,
             heading,
             moves,
-            visited: &path,
+            visited: path,
         };
-        let rows = spec.rows(&ins, &state);
+        let rows = spec.rows(ins, &state);
         let label = goal.and_then(|goal| teacher(g, &rows, cur, goal, spec.kind));
         let choice: RowTarget = {
             let random = match driver {
@@ -150,7 +305,7 @@ pub fn rollout(
         cur = next;
         path.push(next);
     }
-    Ok(Rollout { path, steps })
+    Ok((cur, heading))
 }
 
 /// What [`write`] produced.
@@ -161,6 +316,8 @@ pub struct DatasetSummary {
     pub rows: usize,
     pub width: usize,
     pub skipped: usize,
+    /// Episodes rolled out as split guidance.
+    pub split: usize,
 }
 
 /// Options of [`write`].
@@ -169,6 +326,11 @@ pub struct DatasetOptions<'a> {
     pub noise: Vec<f64>,
     pub seed: u64,
     pub max_moves: usize,
+    /// The share of instructions rolled out as split guidance ([`segments`], 2 or 3 parts
+    /// at random) instead of whole.
+    pub split_share: f64,
+    /// The move budget of each sub-guidance (the pipeline's `follower.max_moves`).
+    pub guidance_moves: usize,
     /// DAgger: roll out with this model instead of the teacher (labels stay the teacher's).
     pub policy: Option<&'a mut FollowerModel>,
 }
@@ -203,32 +365,30 @@ pub fn write(
         rows: 0,
         width: spec.width(),
         skipped: 0,
+        split: 0,
     };
     for (ei, ep) in episodes.iter().enumerate() {
         let Some(g) = graphs.get(&ep.scan) else {
             summary.skipped += 1;
             continue;
         };
-        let Some(goal) = ep.gt_path.last().and_then(|v| g.ix(v)) else {
+        if ep.gt_path.last().and_then(|v| g.ix(v)).is_none() {
             summary.skipped += 1;
             continue;
+        }
+        let split = if rng.gen_bool(opts.split_share.clamp(0.0, 1.0)) {
+            segments(&ep.instruction, ep.gt_path.len(), rng.gen_range(2..=3))
+        } else {
+            None
         };
+        summary.split += split.is_some() as usize;
+        let guidances = guidances(g, ep, split.as_deref(), opts.max_moves, opts.guidance_moves);
         for &noise in &opts.noise {
             let mut driver = match opts.policy.as_deref_mut() {
                 Some(model) => Driver::Model { model, noise },
                 None => Driver::Teacher { noise },
             };
-            let r = rollout(
-                g,
-                world,
-                spec,
-                ep,
-                Some(goal),
-                &mut driver,
-                opts.max_moves,
-                true,
-                &mut rng,
-            )?;
+            let r = rollout(g, world, spec, ep, &guidances, &mut driver, true, &mut rng)?;
             for (rows, label) in r.steps {
                 let Some(label) = label else { continue };
                 for v in &rows.data {
@@ -257,6 +417,8 @@ pub fn write(
         "noise": opts.noise,
         "seed": opts.seed,
         "dagger": opts.policy.is_some(),
+        "split_share": opts.split_share,
+        "guidance_moves": opts.guidance_moves,
     });
     std::fs::write(
         out.join("meta.json"),
@@ -264,4 +426,39 @@ pub fn write(
     )
     .map_err(|e| e.to_string())?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_instruction_is_cut_at_clause_boundaries_and_aligned_along_the_path() {
+        let ins = "Walk out of the bedroom and turn left. Walk down the hallway past the stairs. \
+                   Stop at the second door on the right.";
+        let s = segments(ins, 7, 3).unwrap();
+        let texts: Vec<&str> = s.iter().map(|x| x.text.as_str()).collect();
+        assert_eq!(
+            texts,
+            [
+                "Walk out of the bedroom and turn left.",
+                "Walk down the hallway past the stairs.",
+                "Stop at the second door on the right."
+            ]
+        );
+        // 6 moves shared by words: strictly increasing, the last at the goal.
+        let ends: Vec<usize> = s.iter().map(|x| x.end).collect();
+        assert_eq!(ends, [2, 4, 6]);
+        // Two parts; a clause boundary inside a sentence; a connective does not dangle.
+        let s = segments("Go past the table and turn left, then stop", 4, 2).unwrap();
+        assert_eq!(s[0].text, "Go past the table.");
+        assert_eq!(s[1].text, "Turn left, then stop.");
+        assert_eq!((s[0].end, s[1].end), (2, 3));
+        // Too short to cut.
+        assert_eq!(segments("Walk forward.", 6, 2), None);
+        assert_eq!(segments("Turn left. Stop.", 2, 2), None);
+        // Every part gets a move even when the words say otherwise.
+        let s = segments("Go. Go. Walk all the way down the long hallway to the end.", 4, 3).unwrap();
+        assert_eq!(s.iter().map(|x| x.end).collect::<Vec<_>>(), [1, 2, 3]);
+    }
 }
