@@ -529,3 +529,316 @@ fn a_follower_server_that_breaks_the_protocol_fails_the_episode_with_the_reason(
         "{errors:?}"
     );
 }
+
+/// `GET {url}{path}` as JSON.
+fn get_json(url: &str, path: &str) -> serde_json::Value {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let r = reqwest::get(format!("{url}{path}")).await.unwrap();
+        assert!(r.status().is_success(), "GET {path}: {}", r.status());
+        r.json::<serde_json::Value>().await.unwrap()
+    })
+}
+
+/// The first R2R val_unseen episode's scan graph, follower world and path (by index).
+fn first_r2r_episode(
+    data: &Path,
+) -> (
+    flexvln::benchmark::Episode,
+    std::sync::Arc<flexvln::env::NavGraph>,
+    std::sync::Arc<flexvln::follower::world::FollowerWorld>,
+) {
+    use flexvln::benchmark::objects::ObjectIndex;
+    use flexvln::follower::world::{FollowerWorld, RegionIndex};
+    let root = DataRoot::at(data);
+    let ctx =
+        flexvln::benchmark::score::ScoringContext::load(&root, flexvln::benchmark::DatasetKind::R2r, "val_unseen")
+            .unwrap();
+    let ep = ctx.episodes[0].clone();
+    let g = ctx.graphs[&ep.scan].clone();
+    let graphs: std::collections::HashMap<String, std::sync::Arc<flexvln::env::NavGraph>> =
+        [(ep.scan.clone(), g.clone())].into_iter().collect();
+    let objects = ObjectIndex::load(&root.reverie_bboxes()).unwrap();
+    let regions = RegionIndex::load(&root).unwrap();
+    let world = std::sync::Arc::new(FollowerWorld::build(&graphs, &objects, &regions));
+    (ep, g, world)
+}
+
+#[test]
+fn a_second_guidance_starts_at_its_own_first_clause_in_the_trained_features() {
+    use flexvln::follower::features::{ParsedInstruction, StepState, ROW_FEATURES};
+    let Some(data) = shared_data() else { return };
+    ort_ready();
+    let (ep, g, world) = first_r2r_episode(&data);
+    let places = world.scan(&ep.scan).unwrap();
+    let path: Vec<_> = ep.gt_path.iter().map(|v| g.ix(v).unwrap()).collect();
+    let first = "Walk forward past the table, then go through the doorway.";
+    let second = "Turn left into the bedroom and stop by the bed.";
+    let text = format!("{first} {second}");
+    let model = FollowerModel::load(&followers_root().join("xmodal")).unwrap();
+    let spec = &model.spec;
+    let state = StepState {
+        graph: &g,
+        places,
+        current: path[2],
+        heading: g.heading(path[1], path[2]),
+        moves: 0,
+        visited: &path[..3],
+    };
+    let col = |name: &str| ROW_FEATURES.iter().position(|f| *f == name).unwrap();
+    let v = spec.vocab.len();
+    let width = spec.width();
+    let bow_cur = width - 2 * v; // xmodal: the current clause's bag, then the next one's
+    let concat = spec.rows(&ParsedInstruction::parse_at(&text, first.len() + 1), &state);
+    let alone = spec.rows(&ParsedInstruction::parse(second), &state);
+    let old = spec.rows(&ParsedInstruction::parse(&text), &state); // the v1 pointer
+    let left = spec.vocab.words.iter().position(|w| w == "left").unwrap();
+    let table = spec.vocab.words.iter().position(|w| w == "table").unwrap();
+    for r in 0..concat.targets.len() {
+        let (c, a, o) = (
+            &concat.data[r * width..(r + 1) * width],
+            &alone.data[r * width..(r + 1) * width],
+            &old.data[r * width..(r + 1) * width],
+        );
+        // The current clause is the second guidance's first: "turn left into the bedroom".
+        assert_eq!(c[bow_cur + left], 1.0, "row {r}: cur bag has `left`");
+        assert_eq!(c[bow_cur + table], 0.0, "row {r}: cur bag has no `table`");
+        assert_eq!(
+            &c[bow_cur..],
+            &a[bow_cur..],
+            "row {r}: bags as for the second guidance alone"
+        );
+        for f in [
+            "cur_dir",
+            "cur_room",
+            "next_obj_at",
+            "pointer",
+            "words",
+            "clauses",
+            "guid_room",
+        ] {
+            assert_eq!(c[col(f)], a[col(f)], "row {r}: {f}");
+        }
+        assert_eq!(c[col("pointer")], 0.0);
+        // The earlier guidance is context: its words and clause count are there.
+        assert!(c[col("earlier_words")] > 0.0 && c[col("earlier_clauses")] == 2.0 / 8.0);
+        assert_eq!(a[col("earlier_words")], 0.0);
+        // The whole text from its start (what v1 did at a new guidance) points at the first
+        // guidance's first clause: "walk forward past the table".
+        assert_eq!(o[bow_cur + table], 1.0, "row {r}: the v1 pointer");
+    }
+    // The walk so far is the previous guidance's: 2 moves before, none in this one.
+    assert_eq!(concat.data[col("travelled")], 0.0);
+    assert!(concat.data[col("travelled_before")] > 0.0);
+}
+
+#[test]
+fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
+    use flexvln::agent::flexvln::follower::{Follower, FollowerInput};
+    use flexvln::follower::http::{HttpFollowerClient, SessionState, StepAt};
+    use flexvln::follower::model::OnnxFollower;
+    let Some(data) = shared_data() else { return };
+    ort_ready();
+    // Topo scores the whole frontier of its map, so a map that was not reset shows.
+    let server = serve(&data, "builtin:topo");
+    let (ep, g, world) = first_r2r_episode(&data);
+    let path: Vec<_> = ep.gt_path.iter().map(|v| g.ix(v).unwrap()).collect();
+    assert!(path.len() >= 4);
+    let first = "Walk past the café table, then go through the doorway.";
+    let second = "Turn left and stop by the bed.";
+    let text = format!("{first} {second}");
+    let start = first.len() + 1;
+    let client = HttpFollowerClient::new(&server.url, std::time::Duration::from_secs(20)).unwrap();
+    let mut local = OnnxFollower::new(
+        "topo".into(),
+        FollowerModel::load(&followers_root().join("topo")).unwrap(),
+        world,
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let heading = |i: usize| {
+        if i == 0 {
+            ep.heading
+        } else {
+            g.heading(path[i - 1], path[i])
+        }
+    };
+    let at = |i: usize, instruction: &'static str, guidance_index: usize, keep_map: bool, moves: usize| StepAt {
+        scan: &ep.scan,
+        graph: &g,
+        start: path[0],
+        current: path[i],
+        heading: heading(i),
+        instruction,
+        guidance_start: if guidance_index == 0 { 0 } else { start },
+        guidance_index,
+        keep_map,
+        moves,
+    };
+    let text: &'static str = Box::leak(text.into_boxed_str());
+    let first: &'static str = Box::leak(first.to_string().into_boxed_str());
+    for (episode, keep_map) in [("no-map", false), ("map", true)] {
+        // The first guidance: three viewpoints walked.
+        for i in 0..3 {
+            rt.block_on(client.step(episode, &at(i, first, 0, keep_map, i)))
+                .unwrap();
+        }
+        let ids = get_json(&server.url, "/sessions");
+        let id = ids["sessions"]
+            .as_array()
+            .unwrap()
+            .last()
+            .unwrap()
+            .as_str()
+            .unwrap()
+            .to_string();
+        let s: SessionState = serde_json::from_value(get_json(&server.url, &format!("/sessions/{id}"))).unwrap();
+        assert_eq!(s.trajectory, ep.gt_path[..3].to_vec());
+        assert_eq!((s.instruction.as_str(), s.start), (first, 0));
+        // The second guidance, after the first.
+        let remote = rt.block_on(client.step(episode, &at(2, text, 1, keep_map, 0))).unwrap();
+        let s: SessionState = serde_json::from_value(get_json(&server.url, &format!("/sessions/{id}"))).unwrap();
+        assert_eq!(s.instruction, text);
+        // `start` travels in characters: "café" is one more byte than characters.
+        assert_eq!(s.start, first.chars().count() + 1);
+        assert_eq!(s.start + 1, start);
+        let map: Vec<_> = if keep_map { path[..3].to_vec() } else { vec![path[2]] };
+        assert_eq!(
+            s.trajectory,
+            map.iter().map(|&n| g.id(n).to_string()).collect::<Vec<_>>(),
+            "{episode}: the server's map"
+        );
+        // The same model in process, given the same map, gives the same logits.
+        let nothing = |_| Vec::new();
+        let want = local
+            .propose(&FollowerInput {
+                scan: &ep.scan,
+                graph: &g,
+                current: path[2],
+                heading: heading(2),
+                guidance: text,
+                guidance_start: start,
+                moves: 0,
+                visited: &map,
+                objects_at: &nothing,
+            })
+            .unwrap();
+        assert_eq!(remote.logits, want.logits, "{episode}");
+        assert_eq!(remote.stop, want.stop, "{episode}");
+        // A step of the same guidance sends no new instruction: the map grows again.
+        rt.block_on(client.step(episode, &at(3, text, 1, keep_map, 1))).unwrap();
+        let s: SessionState = serde_json::from_value(get_json(&server.url, &format!("/sessions/{id}"))).unwrap();
+        assert_eq!(s.trajectory.len(), map.len() + 1, "{episode}");
+        rt.block_on(client.end(episode)).unwrap();
+    }
+    // An old client's instruction (no `start`, no `reset_map`) is still understood, and a
+    // `start` past the end is refused with the field named.
+    let rt2 = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt2.block_on(async {
+        let http = reqwest::Client::new();
+        let s: serde_json::Value = http
+            .post(format!("{}/sessions", server.url))
+            .json(&serde_json::json!({"episode": "old", "scan": ep.scan, "viewpoint": ep.start, "heading": 0.0}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let id = s["session"].as_str().unwrap();
+        let put = |body: serde_json::Value| {
+            http.put(format!("{}/sessions/{id}/instruction", server.url))
+                .json(&body)
+                .send()
+        };
+        assert!(put(serde_json::json!({"instruction": "Walk forward."}))
+            .await
+            .unwrap()
+            .status()
+            .is_success());
+        let r = put(serde_json::json!({"instruction": "Walk.", "start": 9}))
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400);
+        let body = r.text().await.unwrap();
+        assert!(body.contains("start") && body.contains("past the end"), "{body}");
+    });
+}
+
+#[test]
+fn a_remote_follower_walks_as_the_local_one_when_the_map_is_not_kept() {
+    use flexvln::llm::mock::{MockConfig, MockServer, Responder};
+    let Some(data) = shared_data() else { return };
+    ort_ready();
+    let server = serve(&data, "builtin:topo");
+    let llm = MockServer::spawn(MockConfig {
+        responder: Responder::from_fn(flexvln::pipeline::scripted::reply),
+        ..Default::default()
+    })
+    .unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let root = DataRoot::at(&data);
+    let run = |name: &str, model: &str, keep_map: bool| {
+        let dir = tmp.path().join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        let config = dir.join("exp.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "[llm.models.m]\nbase_url = \"{}\"\nmodel = \"mock-model\"\n\
+                 [llm.roles]\nplanner = \"m\"\nverifier = \"m\"\narbiter = \"m\"\nlocator = \"m\"\nperception = \"m\"\n\
+                 [llm.retry]\nbase_delay_ms = 1\nmax_delay_ms = 5\n\
+                 [run]\ndataset = \"reverie\"\nsplit = \"val_unseen\"\nconcurrency = 4\n[locator]\nranker = \"none\"\n\
+                 [perception]\nposition = \"planner\"\n\
+                 [follower]\nmodels = [\"{model}\"]\nensemble = \"summed\"\nmax_moves = 2\nkeep_map = {keep_map}\n",
+                llm.base_url()
+            ),
+        )
+        .unwrap();
+        eval(
+            &root,
+            &EvalOptions {
+                config,
+                out: dir.join("run"),
+                limit: Some(8),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut recs = records(&dir.join("run"));
+        recs.sort_by(|a, b| a.instr_id.cmp(&b.instr_id));
+        recs
+    };
+    let walks = |rs: &[EpisodeRecord]| -> Vec<Vec<String>> {
+        rs.iter()
+            .map(|r| r.trajectory.iter().map(|s| s.viewpoint.clone()).collect())
+            .collect()
+    };
+    let remote = run("remote", &server.url, false);
+    let local = run("local", "builtin:topo", false);
+    assert!(
+        remote.iter().chain(&local).all(|r| r.error.is_none()),
+        "{:?}",
+        remote.iter().chain(&local).find_map(|r| r.error.clone())
+    );
+    // Several guidances an episode, later ones with moves: the reset had something to do.
+    assert!(
+        local
+            .iter()
+            .any(|r| r.plans.iter().skip(1).any(|p| !p.moves.is_empty())),
+        "no episode moved on a second guidance"
+    );
+    assert_eq!(
+        walks(&remote),
+        walks(&local),
+        "the server forgets its map at each guidance"
+    );
+}
