@@ -841,4 +841,8 @@ fn a_remote_follower_walks_as_the_local_one_when_the_map_is_not_kept() {
         walks(&local),
         "the server forgets its map at each guidance"
     );
+    // The map matters in these episodes: kept, the walks differ; so a server that ignored
+    // the reset (what the protocol could not say before) would fail the comparison above.
+    let kept = run("kept", "builtin:topo", true);
+    assert_ne!(walks(&kept), walks(&local), "keep_map makes no difference here");
 }
