@@ -40,4 +40,10 @@ if ! command -v slurmctld >/dev/null 2>&1 || ! command -v slurmd >/dev/null 2>&1
 fi
 # --- end Slurm ----------------------------------------------------------------------------
 
+# Formatting and lints first: a tree that does not pass them does not get tested.
+cargo fmt --check
+cargo clippy --locked --all-targets -- -D warnings
+
+# Plain `cargo test` is hermetic; the tests that need the data, models and daemons installed
+# above are #[ignore]d there and run here.
 cargo test --locked -- --include-ignored

@@ -9,24 +9,17 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::path::Path;
 use std::process::{Command, Stdio};
 
+use flexvln::agents::flexvln::followers::features::{RowTarget, StepRows};
+use flexvln::agents::flexvln::followers::model::{followers_root, FollowerModel};
+use flexvln::agents::flexvln::followers::spec::TRAINED;
+use flexvln::agents::EpisodeRecord;
 use flexvln::datadir::DataRoot;
-use flexvln::follower::features::{RowTarget, StepRows};
-use flexvln::follower::model::{followers_root, FollowerModel};
-use flexvln::follower::spec::TRAINED;
-use flexvln::pipeline::episode::EpisodeRecord;
-use flexvln::pipeline::run::{eval, EvalOptions};
+use flexvln::run::{eval, EvalOptions};
 
 use crate::support::{flexvln, shared_data, stderr, stdout};
 
 fn ort_ready() {
-    if std::env::var_os("ORT_DYLIB_PATH").is_none() {
-        let lib = flexvln::models::embedding::default_ort_lib();
-        assert!(
-            lib.is_file(),
-            "ONNX Runtime missing at {}: run `bash scripts/setup_models.sh`",
-            lib.display()
-        );
-    }
+    crate::support::ort_ready();
 }
 
 fn records(run: &Path) -> Vec<EpisodeRecord> {
@@ -37,6 +30,7 @@ fn records(run: &Path) -> Vec<EpisodeRecord> {
         .collect()
 }
 
+#[ignore = "needs ONNX Runtime: run scripts/test.sh"]
 #[test]
 fn onnx_runtime_gives_the_training_frameworks_outputs_for_every_shipped_model() {
     ort_ready();
@@ -69,6 +63,7 @@ fn onnx_runtime_gives_the_training_frameworks_outputs_for_every_shipped_model() 
     }
 }
 
+#[ignore = "needs ONNX Runtime: run scripts/test.sh"]
 #[test]
 fn a_model_directory_that_does_not_fit_the_feature_code_is_refused_with_the_reason() {
     ort_ready();
@@ -118,9 +113,10 @@ fn read_u32(p: &Path) -> Vec<u32> {
         .collect()
 }
 
+#[ignore = "needs the shared data: run scripts/test.sh"]
 #[test]
 fn teacher_roll_outs_write_consistent_rows_that_follow_the_ground_truth_path() {
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     let tmp = tempfile::tempdir().unwrap();
     let data_arg = data.to_string_lossy().to_string();
     for kind in ["xmodal", "topo"] {
@@ -205,9 +201,10 @@ fn follower_config(dir: &Path, models: &[&str], extra: &str) -> std::path::PathB
     p
 }
 
+#[ignore = "needs the shared data, ONNX Runtime: run scripts/test.sh"]
 #[test]
 fn follower_only_runs_score_r2r_and_reverie_without_calling_an_llm() {
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     ort_ready();
     let tmp = tempfile::tempdir().unwrap();
     let data_arg = data.to_string_lossy().to_string();
@@ -397,9 +394,10 @@ fn open_sessions(url: &str) -> u64 {
     })
 }
 
+#[ignore = "needs the shared data, ONNX Runtime: run scripts/test.sh"]
 #[test]
 fn a_model_behind_the_http_protocol_walks_exactly_as_it_does_in_process() {
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     ort_ready();
     let server = serve(&data, "builtin:xmodal");
     let tmp = tempfile::tempdir().unwrap();
@@ -467,9 +465,10 @@ fn a_model_behind_the_http_protocol_walks_exactly_as_it_does_in_process() {
     }
 }
 
+#[ignore = "needs the shared data: run scripts/test.sh"]
 #[test]
 fn a_follower_server_that_breaks_the_protocol_fails_the_episode_with_the_reason() {
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     // Answers every request with one logit, whatever the candidates.
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let url = format!("http://{}", listener.local_addr().unwrap());
@@ -549,10 +548,10 @@ fn first_r2r_episode(
 ) -> (
     flexvln::benchmark::Episode,
     std::sync::Arc<flexvln::env::NavGraph>,
-    std::sync::Arc<flexvln::follower::world::FollowerWorld>,
+    std::sync::Arc<flexvln::agents::flexvln::followers::world::FollowerWorld>,
 ) {
+    use flexvln::agents::flexvln::followers::world::{FollowerWorld, RegionIndex};
     use flexvln::benchmark::objects::ObjectIndex;
-    use flexvln::follower::world::{FollowerWorld, RegionIndex};
     let root = DataRoot::at(data);
     let ctx =
         flexvln::benchmark::score::ScoringContext::load(&root, flexvln::benchmark::DatasetKind::R2r, "val_unseen")
@@ -569,8 +568,8 @@ fn first_r2r_episode(
 
 #[test]
 fn a_second_guidance_starts_at_its_own_first_clause_in_the_trained_features() {
-    use flexvln::follower::features::{ParsedInstruction, StepState, ROW_FEATURES};
-    let Some(data) = shared_data() else { return };
+    use flexvln::agents::flexvln::followers::features::{ParsedInstruction, StepState, ROW_FEATURES};
+    let data = shared_data();
     ort_ready();
     let (ep, g, world) = first_r2r_episode(&data);
     let places = world.scan(&ep.scan).unwrap();
@@ -637,10 +636,10 @@ fn a_second_guidance_starts_at_its_own_first_clause_in_the_trained_features() {
 
 #[test]
 fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
-    use flexvln::agent::flexvln::follower::{Follower, FollowerInput};
-    use flexvln::follower::http::{HttpFollowerClient, SessionState, StepAt};
-    use flexvln::follower::model::OnnxFollower;
-    let Some(data) = shared_data() else { return };
+    use flexvln::agents::flexvln::followers::ensemble::{Follower, FollowerInput};
+    use flexvln::agents::flexvln::followers::http::{HttpFollowerClient, SessionState, StepAt};
+    use flexvln::agents::flexvln::followers::model::OnnxFollower;
+    let data = shared_data();
     ort_ready();
     // Topo scores the whole frontier of its map, so a map that was not reset shows.
     let server = serve(&data, "builtin:topo");
@@ -776,11 +775,11 @@ fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
 #[test]
 fn a_remote_follower_walks_as_the_local_one_when_the_map_is_not_kept() {
     use flexvln::llm::mock::{MockConfig, MockServer, Responder};
-    let Some(data) = shared_data() else { return };
+    let data = shared_data();
     ort_ready();
     let server = serve(&data, "builtin:topo");
     let llm = MockServer::spawn(MockConfig {
-        responder: Responder::from_fn(flexvln::pipeline::scripted::reply),
+        responder: Responder::from_fn(flexvln::agents::flexvln::scripted::reply),
         ..Default::default()
     })
     .unwrap();
