@@ -10,6 +10,8 @@
 //! - [`benchmark`]: the *benchmark*: datasets as one [`benchmark::Episode`] type, the
 //!   official metrics per episode and their aggregation, submission files and scoring.
 //! - [`prompts`]: prompt files (`prompts/<role>/`), loaded, hashed and filled in.
+//! - [`redact`]: text made safe to store and show (keys masked, control characters escaped);
+//!   used by every layer that stores or prints untrusted text.
 //! - [`llm`]: the LLM gateway only (client, rate limits, retries, cache, cost ledger, local
 //!   engine, loopback mock). It knows nothing of episodes beyond an opaque tag per call.
 //! - [`models`]: local models run with ort (the Object Locator's text embeddings).
@@ -38,8 +40,15 @@ pub mod env;
 pub mod llm;
 pub mod models;
 pub mod prompts;
+pub mod redact;
 pub mod report;
 pub mod run;
 
 #[path = "../actors/mod.rs"]
 pub mod actors;
+
+/// The git revision this binary was built from (`build.rs`: `git rev-parse HEAD`, with
+/// `-dirty` when tracked files differed from it), or `unknown` when it was built outside a
+/// git checkout (a crates.io package). Run manifests record it: it says what code ran, not
+/// what the working tree holds when the run starts.
+pub const GIT_REVISION: &str = env!("FLEXVLN_GIT_REVISION");

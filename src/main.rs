@@ -11,13 +11,14 @@ mod cli;
 
 use flexvln::agents::baseline::{self, BaselineAgent};
 use flexvln::benchmark::score::{score_file, ScoreOptions, ScoreReport, ScoringContext};
+use flexvln::benchmark::stats::{self, CiMethod, CiOptions, IntervalSet};
 use flexvln::benchmark::{datasets, metrics, submission, DatasetKind};
 use flexvln::datadir::DataRoot;
 
 #[derive(Parser)]
 #[command(
     name = "flexvln",
-    version,
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("FLEXVLN_GIT_REVISION"), ")"),
     about = "Run and evaluate the FlexVLN agent for Vision-and-Language Navigation"
 )]
 struct Cli {
@@ -68,6 +69,9 @@ enum Command {
     /// Write one self-contained HTML page (and Markdown) of run directories: metric tables,
     /// cost, latency, failure reasons, trajectory plots
     Report(ReportArgs),
+    /// Compare two run directories over their common episodes: B − A per metric with its
+    /// bootstrap interval, exact McNemar (SR, OSR, RGS) and sign-flip (the others) tests
+    Compare(CompareArgs),
     /// The LLM gateway: benchmark a provider, summarise a ledger, run a loopback mock server
     Llm {
         #[command(subcommand)]
@@ -89,6 +93,49 @@ struct ReportArgs {
     /// Plot exactly these episodes (comma-separated ids) instead
     #[arg(long, value_delimiter = ',', value_name = "ID,...")]
     plot_episodes: Option<Vec<String>>,
+    #[command(flatten)]
+    ci: CiArgs,
+}
+
+/// How the confidence intervals are made (docs/statistics.md).
+#[derive(Args)]
+struct CiArgs {
+    /// Bootstrap of the 95 % intervals: auto (whole scans where episodes share scans, else
+    /// episodes), episodes, or scans
+    #[arg(long = "ci", value_name = "METHOD", default_value = "auto", value_parser = ci_method())]
+    ci_method: CiMethod,
+    /// Bootstrap resamples (and random sign patterns of the sign-flip tests)
+    #[arg(long, value_name = "N", default_value_t = stats::DEFAULT_RESAMPLES)]
+    resamples: usize,
+    /// Seed of the resamples
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    ci_seed: u64,
+}
+
+impl CiArgs {
+    fn options(&self) -> Result<CiOptions> {
+        let o = CiOptions {
+            method: self.ci_method,
+            resamples: self.resamples,
+            seed: self.ci_seed,
+            ..Default::default()
+        };
+        o.validate().map_err(|e| anyhow::anyhow!("--{e}"))?;
+        Ok(o)
+    }
+}
+
+#[derive(Args)]
+struct CompareArgs {
+    /// Run A (the base): a run directory written by `eval`, `merge` or `sweep`
+    a: PathBuf,
+    /// Run B: the differences are B − A
+    b: PathBuf,
+    /// Print one JSON object
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    ci: CiArgs,
 }
 
 #[derive(Args)]
@@ -172,6 +219,10 @@ struct SweepArgs {
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
+    /// The run the summary compares every other run with (paired differences with intervals
+    /// and tests; overrides the sweep file's `[sweep] base`)
+    #[arg(long, value_name = "RUN")]
+    base: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -259,6 +310,15 @@ struct MockArgs {
     /// without a model)
     #[arg(long, conflicts_with = "reply")]
     flexvln: bool,
+    /// Answer this fraction (0 to 1) of requests, drawn at random, with 429 rate_limit_exceeded
+    #[arg(long, default_value_t = 0.0, value_name = "FRACTION")]
+    rate_limit_fraction: f64,
+    /// The Retry-After of those 429s, verbatim (e.g. 0.5, 2, 250ms); default: no Retry-After
+    #[arg(long, value_name = "VALUE", requires = "rate_limit_fraction")]
+    rate_limit_retry_after: Option<String>,
+    /// Seed of the random draws (latency, 429s)
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Args)]
@@ -287,6 +347,8 @@ struct ScoreArgs {
     /// Also write per-episode metric rows (JSON lines) to this file
     #[arg(long, value_name = "FILE")]
     per_episode: Option<PathBuf>,
+    #[command(flatten)]
+    ci: CiArgs,
     /// The submission file
     file: PathBuf,
 }
@@ -315,19 +377,39 @@ struct EpisodesArgs {
     out: Option<PathBuf>,
 }
 
+/// Log output goes through this: a key that slipped into a log message (a URL, a provider's
+/// error text) is masked before it reaches stderr. (Control characters in untrusted values
+/// are escaped where they are logged, with [`flexvln::redact::escape_control`].)
+struct MaskedStderr;
+
+impl std::io::Write for MaskedStderr {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        // The formatter writes one whole event per call.
+        let text = String::from_utf8_lossy(buf);
+        std::io::stderr()
+            .lock()
+            .write_all(flexvln::redact::mask_secrets(&text).as_bytes())?;
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,flexvln=info".into()),
         )
-        .with_writer(std::io::stderr)
+        .with_writer(|| MaskedStderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            // Errors quote files, ids and providers: no key, no raw control character.
+            eprintln!("error: {}", flexvln::redact::for_terminal(&format!("{e:#}")));
             ExitCode::FAILURE
         }
     }
@@ -356,7 +438,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     "warning: {} of the {} selected episodes are in no run ({}{more}; all listed in {}): the metrics cover the {} that are",
                     m.missing.len(),
                     m.selected,
-                    shown.join(", "),
+                    flexvln::redact::escape_control(&shown.join(", ")),
                     out.join("manifest.json").display(),
                     m.episodes
                 );
@@ -365,7 +447,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 println!("{}", m.metrics);
             } else {
                 println!("{} episodes merged into {}", m.episodes, out.display());
-                println!("metrics: {}", m.metrics);
+                print_metrics(&m.metrics);
                 print!("{}", m.ledger.table());
             }
             Ok(ExitCode::SUCCESS)
@@ -383,6 +465,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Report(args) => report(&root, args),
+        Command::Compare(args) => {
+            let c = flexvln::report::compare::compare_dirs(&root, &args.a, &args.b, &args.ci.options()?)?;
+            if args.json {
+                println!("{}", serde_json::to_string(&c.to_json())?);
+            } else {
+                print!("{}", c.text());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Llm { cmd } => match cmd {
             LlmCommand::Bench(args) => llm_bench(args),
             LlmCommand::Ledger { file, json } => llm_ledger(&file, json),
@@ -397,6 +488,7 @@ fn report(root: &DataRoot, args: ReportArgs) -> Result<ExitCode> {
         runs: args.runs,
         plots: args.plots,
         plot_episodes: args.plot_episodes,
+        ci: args.ci.options()?,
     };
     let r = flexvln::report::build(root, &opts)?;
     let md = args.out.with_extension("md");
@@ -441,6 +533,7 @@ fn load_context(root: &DataRoot, split: &SplitArgs) -> Result<ScoringContext> {
 }
 
 fn score(root: &DataRoot, args: ScoreArgs) -> Result<ExitCode> {
+    let ci = args.ci.options()?;
     let ctx = load_context(root, &args.split)?;
     let opts = ScoreOptions {
         expand: args.expand,
@@ -457,14 +550,14 @@ fn score(root: &DataRoot, args: ScoreArgs) -> Result<ExitCode> {
     }
     let mut stdout = std::io::stdout().lock();
     if args.json {
-        writeln!(stdout, "{}", serde_json::to_string(&report.to_json())?)?;
+        writeln!(stdout, "{}", serde_json::to_string(&report.to_json_with(&ci))?)?;
     } else {
-        write!(stdout, "{}", render_table(&report))?;
+        write!(stdout, "{}", render_table(&report, &report.intervals(&ci)))?;
     }
     Ok(ExitCode::SUCCESS)
 }
 
-fn render_table(r: &ScoreReport) -> String {
+fn render_table(r: &ScoreReport, ci: &IntervalSet) -> String {
     let mut s = format!("{} {}: {} episodes", r.dataset, r.split, r.episodes);
     if r.episodes != r.total {
         s.push_str(&format!(
@@ -505,6 +598,27 @@ fn render_table(r: &ScoreReport) -> String {
             .collect::<Vec<_>>()
             .join(", ")
     ));
+    if !ci.intervals.is_empty() {
+        s.push_str(&format!(
+            "{} % intervals ({}):\n",
+            stats::fmt_level(ci.level),
+            ci.describe()
+        ));
+        for k in &keys {
+            if let Some(i) = ci.get(k) {
+                s.push_str(&format!(
+                    "{:>8} {:>8.2}  [{:.2}, {:.2}]\n",
+                    k.to_uppercase(),
+                    r.summary.get(k).unwrap_or(0.0),
+                    i.lo,
+                    i.hi
+                ));
+            }
+        }
+        if let Some(n) = &ci.note {
+            s.push_str(&format!("note: {n}\n"));
+        }
+    }
     if r.expanded_steps > 0 {
         s.push_str(&format!("--expand inserted {} viewpoints\n", r.expanded_steps));
     }
@@ -653,6 +767,8 @@ fn llm_bench(args: BenchArgs) -> Result<ExitCode> {
             "queue_p50_ms": report.queue_p50_ms, "queue_p95_ms": report.queue_p95_ms, "queue_p99_ms": report.queue_p99_ms,
             "tokens": report.tokens, "cost_usd": report.cost_usd,
             "rpm_limit": report.rpm_limit, "tpm_limit": report.tpm_limit, "errors": report.errors,
+            "in_flight_limit": report.in_flight.as_ref().map(|l| l.limit),
+            "in_flight": report.in_flight,
         });
         println!("{v}");
     } else {
@@ -691,6 +807,14 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
     if args.flexvln {
         cfg.responder = Responder::from_fn(flexvln::agents::flexvln::scripted::reply);
     }
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.rate_limit_fraction),
+        "--rate-limit-fraction {}: expected a fraction between 0 and 1",
+        args.rate_limit_fraction
+    );
+    cfg.rate_limit_fraction = args.rate_limit_fraction;
+    cfg.rate_limit_retry_after = args.rate_limit_retry_after;
+    cfg.seed = args.seed;
     let server = MockServer::spawn_on(cfg, args.port)?;
     println!("{}", server.base_url());
     std::io::stdout().flush()?;
@@ -735,7 +859,7 @@ fn run_eval(root: &DataRoot, args: EvalArgs) -> Result<ExitCode> {
     } else {
         let t = &s.ledger.total;
         println!("{} episodes in {:.1} s -> {}", s.episodes, s.wall_s, s.out.display());
-        println!("metrics: {}", s.metrics);
+        print_metrics(&s.metrics);
         println!("end reasons: {:?}", s.end_reasons);
         if s.model_restarts > 0 {
             println!("model actors restarted {} time(s)", s.model_restarts);
@@ -791,6 +915,7 @@ fn run_sweep(root: &DataRoot, args: SweepArgs) -> Result<ExitCode> {
     };
     opts.concurrency = args.concurrency;
     opts.max_usd = args.max_usd;
+    opts.base = args.base.clone();
     opts.progress = std::io::IsTerminal::is_terminal(&std::io::stderr());
     if args.dry_run {
         let (s, rows) = sweep::plan(root, &opts)?;
@@ -829,6 +954,38 @@ fn run_sweep(root: &DataRoot, args: SweepArgs) -> Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// `metrics.json` for people: the values on one line, their intervals (`ci`) on the next.
+fn print_metrics(metrics: &serde_json::Value) {
+    let mut values = metrics.clone();
+    let ci = values.as_object_mut().and_then(|m| m.remove("ci"));
+    println!("metrics: {values}");
+    let Some(ci) = ci.as_ref().and_then(|c| c.as_object()) else {
+        return;
+    };
+    let cells: Vec<String> = ci
+        .iter()
+        .filter_map(|(k, v)| Some(format!("{k} [{:.2}, {:.2}]", v["lo"].as_f64()?, v["hi"].as_f64()?)))
+        .collect();
+    if let Some(first) = ci.values().next() {
+        println!(
+            "{} % intervals (bootstrap over {}, docs/statistics.md): {}",
+            stats::fmt_level(first["level"].as_f64().unwrap_or(0.95)),
+            if first["method"] == "scans" {
+                format!("{} scans", first["clusters"])
+            } else {
+                format!("{} episodes", first["episodes"])
+            },
+            cells.join(", ")
+        );
+    }
+}
+
+/// `--ci` values.
+fn ci_method() -> impl clap::builder::TypedValueParser<Value = CiMethod> {
+    use clap::builder::{PossibleValuesParser, TypedValueParser};
+    PossibleValuesParser::new(CiMethod::NAMES).map(|s| s.parse().unwrap_or_default())
 }
 
 /// `--agent` values of `flexvln baseline`.
