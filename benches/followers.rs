@@ -12,7 +12,7 @@ use std::time::Instant;
 use flexvln::agents::flexvln::followers::model::{followers_root, FollowerModel, OnnxFollower};
 use flexvln::agents::flexvln::followers::spec::TRAINED;
 use flexvln::agents::flexvln::followers::world::{FollowerWorld, RegionIndex};
-use flexvln::agents::flexvln::followers::{Follower, FollowerInput};
+use flexvln::agents::flexvln::followers::{Follower, FollowerInput, TextKind};
 use flexvln::benchmark::objects::ObjectIndex;
 use flexvln::benchmark::score::ScoringContext;
 use flexvln::benchmark::DatasetKind;
@@ -45,6 +45,7 @@ fn main() {
                     heading,
                     guidance: &ep.instruction,
                     guidance_start: 0,
+                    kind: TextKind::Instruction,
                     moves,
                     visited: &visited,
                     objects_at: &nothing,

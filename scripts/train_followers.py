@@ -14,7 +14,10 @@ labels from the teacher). Seeds are fixed; numpy and onnx are the only dependenc
 Half of the instructions (--split-share) are rolled out as the pipeline gives guidance: cut
 into 2-3 sub-guidances at clause boundaries, each ending at the ground-truth viewpoint its
 share of the words reaches; the follower gets one at a time after the earlier ones (all so
-far, joined, the current one marked) and keeps its map, as in the paper's "map + multi". Each
+far, joined, the current one marked) and keeps its map, as in the paper's "map + multi". The
+rows say which is which (feature `is_instruction`, version 3): a whole instruction as a
+dataset gives it, or a guidance as the planner gives it, so that a model trained on short
+sub-guidances does not stop as early after a short dataset instruction. Each
 round is validated on R2R val_seen both ways (whole instructions, and split with
 `flexvln follower validate --segmented`), and the round with the best mean SR is kept.
 
@@ -287,7 +290,7 @@ def write_meta(out, name, meta, cfg, args, history, seconds):
         "width": meta["width"],
         "vocab_size": meta["vocab_size"],
         "trained": {
-            "data": "R2R train: shortest-path teacher roll-outs (noise 0 and 0.3), then DAgger rounds (the model's own roll-outs, noise 0.05, teacher labels); a share of the instructions split into 2-3 concatenated sub-guidances with the map kept",
+            "data": "R2R train: shortest-path teacher roll-outs (noise 0 and 0.3), then DAgger rounds (the model's own roll-outs, noise 0.05, teacher labels); a share of the instructions split into 2-3 concatenated sub-guidances with the map kept, marked as guidance (is_instruction = 0), the others whole (is_instruction = 1)",
             "split_share": args.split_share,
             "kept_by": "best mean of val_seen SR (whole instructions) and val_seen segmented SR",
             "hidden": cfg["hidden"],

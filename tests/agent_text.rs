@@ -3,6 +3,7 @@
 use std::f64::consts::PI;
 
 use flexvln::agents::flexvln::describe::{self, Surroundings};
+use flexvln::agents::flexvln::followers::TextKind;
 use flexvln::agents::flexvln::perception::annotations::{self as observation, dominant_sector};
 use flexvln::agents::flexvln::planner::{self, PlanError, PlannerOutput};
 use flexvln::agents::flexvln::{followers::arbiter, locator, verifier};
@@ -364,6 +365,7 @@ fn followers_propose_and_the_ensemble_agrees_or_asks_the_arbiter() {
         heading: 0.0,
         guidance: "Turn right to the lamp and stop",
         guidance_start: 0,
+        kind: TextKind::Guidance,
         moves: 0,
         visited: &visited,
         objects_at: &objects,
@@ -378,6 +380,7 @@ fn followers_propose_and_the_ensemble_agrees_or_asks_the_arbiter() {
         heading: std::f64::consts::FRAC_PI_2,
         guidance: "Turn right to the lamp and stop",
         guidance_start: 0,
+        kind: TextKind::Guidance,
         moves: 1,
         visited: &visited,
         objects_at: &objects,
@@ -393,6 +396,7 @@ fn followers_propose_and_the_ensemble_agrees_or_asks_the_arbiter() {
         heading: 0.6,
         guidance: "Go to the sofa",
         guidance_start: 0,
+        kind: TextKind::Guidance,
         moves: 0,
         visited: &visited,
         objects_at: &objects,

@@ -566,9 +566,10 @@ fn first_r2r_episode(
     (ep, g, world)
 }
 
+#[ignore = "needs the shared data, ONNX Runtime: run scripts/test.sh"]
 #[test]
 fn a_second_guidance_starts_at_its_own_first_clause_in_the_trained_features() {
-    use flexvln::agents::flexvln::followers::features::{ParsedInstruction, StepState, ROW_FEATURES};
+    use flexvln::agents::flexvln::followers::features::{ParsedInstruction, StepState, TextKind, ROW_FEATURES};
     let data = shared_data();
     ort_ready();
     let (ep, g, world) = first_r2r_episode(&data);
@@ -591,9 +592,12 @@ fn a_second_guidance_starts_at_its_own_first_clause_in_the_trained_features() {
     let v = spec.vocab.len();
     let width = spec.width();
     let bow_cur = width - 2 * v; // xmodal: the current clause's bag, then the next one's
-    let concat = spec.rows(&ParsedInstruction::parse_at(&text, first.len() + 1), &state);
-    let alone = spec.rows(&ParsedInstruction::parse(second), &state);
-    let old = spec.rows(&ParsedInstruction::parse(&text), &state); // the v1 pointer
+    let concat = spec.rows(
+        &ParsedInstruction::parse_at(&text, first.len() + 1, TextKind::Guidance),
+        &state,
+    );
+    let alone = spec.rows(&ParsedInstruction::parse(second, TextKind::Guidance), &state);
+    let old = spec.rows(&ParsedInstruction::parse(&text, TextKind::Guidance), &state); // the v1 pointer
     let left = spec.vocab.words.iter().position(|w| w == "left").unwrap();
     let table = spec.vocab.words.iter().position(|w| w == "table").unwrap();
     for r in 0..concat.targets.len() {
@@ -634,9 +638,11 @@ fn a_second_guidance_starts_at_its_own_first_clause_in_the_trained_features() {
     assert!(concat.data[col("travelled_before")] > 0.0);
 }
 
+#[ignore = "needs the shared data, ONNX Runtime: run scripts/test.sh"]
 #[test]
 fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
     use flexvln::agents::flexvln::followers::ensemble::{Follower, FollowerInput};
+    use flexvln::agents::flexvln::followers::features::TextKind;
     use flexvln::agents::flexvln::followers::http::{HttpFollowerClient, SessionState, StepAt};
     use flexvln::agents::flexvln::followers::model::OnnxFollower;
     let data = shared_data();
@@ -675,6 +681,7 @@ fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
         heading: heading(i),
         instruction,
         guidance_start: if guidance_index == 0 { 0 } else { start },
+        kind: TextKind::Guidance,
         guidance_index,
         keep_map,
         moves,
@@ -698,7 +705,10 @@ fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
             .to_string();
         let s: SessionState = serde_json::from_value(get_json(&server.url, &format!("/sessions/{id}"))).unwrap();
         assert_eq!(s.trajectory, ep.gt_path[..3].to_vec());
-        assert_eq!((s.instruction.as_str(), s.start), (first, 0));
+        assert_eq!(
+            (s.instruction.as_str(), s.start, s.kind),
+            (first, 0, TextKind::Guidance)
+        );
         // The second guidance, after the first.
         let remote = rt.block_on(client.step(episode, &at(2, text, 1, keep_map, 0))).unwrap();
         let s: SessionState = serde_json::from_value(get_json(&server.url, &format!("/sessions/{id}"))).unwrap();
@@ -722,6 +732,7 @@ fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
                 heading: heading(2),
                 guidance: text,
                 guidance_start: start,
+                kind: TextKind::Guidance,
                 moves: 0,
                 visited: &map,
                 objects_at: &nothing,
@@ -763,6 +774,33 @@ fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
             .unwrap()
             .status()
             .is_success());
+        let state = |http: reqwest::Client| async move {
+            let s: SessionState = http
+                .get(format!("{}/sessions/{id}", server.url))
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            s
+        };
+        // No `kind`: a planner's guidance, as before the field.
+        assert_eq!(state(http.clone()).await.kind, TextKind::Guidance);
+        assert!(
+            put(serde_json::json!({"instruction": "Walk forward.", "kind": "instruction"}))
+                .await
+                .unwrap()
+                .status()
+                .is_success()
+        );
+        assert_eq!(state(http.clone()).await.kind, TextKind::Instruction);
+        let r = put(serde_json::json!({"instruction": "Walk.", "kind": "sentence"}))
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400);
+        let body = r.text().await.unwrap();
+        assert!(body.contains("kind") || body.contains("variant"), "{body}");
         let r = put(serde_json::json!({"instruction": "Walk.", "start": 9}))
             .await
             .unwrap();
@@ -772,6 +810,7 @@ fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
     });
 }
 
+#[ignore = "needs the shared data, ONNX Runtime: run scripts/test.sh"]
 #[test]
 fn a_remote_follower_walks_as_the_local_one_when_the_map_is_not_kept() {
     use flexvln::llm::mock::{MockConfig, MockServer, Responder};
@@ -844,4 +883,96 @@ fn a_remote_follower_walks_as_the_local_one_when_the_map_is_not_kept() {
     // the reset (what the protocol could not say before) would fail the comparison above.
     let kept = run("kept", "builtin:topo", true);
     assert_ne!(walks(&kept), walks(&local), "keep_map makes no difference here");
+}
+
+#[ignore = "needs the shared data, ONNX Runtime: run scripts/test.sh"]
+#[test]
+fn the_rows_say_whether_the_text_is_a_dataset_instruction_or_a_guidance_and_http_carries_it() {
+    use flexvln::agents::flexvln::followers::ensemble::{Follower, FollowerInput};
+    use flexvln::agents::flexvln::followers::features::{ParsedInstruction, StepState, TextKind, ROW_FEATURES};
+    use flexvln::agents::flexvln::followers::http::{HttpFollowerClient, StepAt};
+    use flexvln::agents::flexvln::followers::model::OnnxFollower;
+    let data = shared_data();
+    ort_ready();
+    let (ep, g, world) = first_r2r_episode(&data);
+    let places = world.scan(&ep.scan).unwrap();
+    let path: Vec<_> = ep.gt_path.iter().map(|v| g.ix(v).unwrap()).collect();
+    let text = "Go to the bedroom and stop by the bed.";
+    let col = ROW_FEATURES.iter().position(|f| *f == "is_instruction").unwrap();
+    for name in ["xmodal", "history", "topo"] {
+        let model = FollowerModel::load(&followers_root().join(name)).unwrap();
+        let spec = &model.spec;
+        let state = StepState {
+            graph: &g,
+            places,
+            current: path[1],
+            heading: g.heading(path[0], path[1]),
+            moves: 1,
+            visited: &path[..2],
+        };
+        let whole = spec.rows(&ParsedInstruction::parse(text, TextKind::Instruction), &state);
+        let guidance = spec.rows(&ParsedInstruction::parse(text, TextKind::Guidance), &state);
+        let w = spec.width();
+        assert_eq!(whole.targets, guidance.targets);
+        for r in 0..whole.targets.len() {
+            let (a, b) = (&whole.data[r * w..(r + 1) * w], &guidance.data[r * w..(r + 1) * w]);
+            assert_eq!((a[col], b[col]), (1.0, 0.0), "{name} row {r}");
+            let differ: Vec<usize> = (0..w).filter(|&i| a[i] != b[i]).collect();
+            assert_eq!(differ, [col], "{name} row {r}: only the flag differs");
+        }
+    }
+    // Over HTTP the flag reaches the reference server: its logits are the in-process
+    // model's for the same kind, and the two kinds score differently.
+    let server = serve(&data, "builtin:history");
+    let client = HttpFollowerClient::new(&server.url, std::time::Duration::from_secs(20)).unwrap();
+    let mut local = OnnxFollower::new(
+        "history".into(),
+        FollowerModel::load(&followers_root().join("history")).unwrap(),
+        world.clone(),
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let nothing = |_| Vec::new();
+    let mut stops = Vec::new();
+    for (episode, kind) in [("whole", TextKind::Instruction), ("guidance", TextKind::Guidance)] {
+        let at = |i: usize| StepAt {
+            scan: &ep.scan,
+            graph: &g,
+            start: path[0],
+            current: path[i],
+            heading: if i == 0 {
+                ep.heading
+            } else {
+                g.heading(path[i - 1], path[i])
+            },
+            instruction: text,
+            guidance_start: 0,
+            kind,
+            guidance_index: 0,
+            keep_map: true,
+            moves: i,
+        };
+        rt.block_on(client.step(episode, &at(0))).unwrap();
+        let remote = rt.block_on(client.step(episode, &at(1))).unwrap();
+        let want = local
+            .propose(&FollowerInput {
+                scan: &ep.scan,
+                graph: &g,
+                current: path[1],
+                heading: g.heading(path[0], path[1]),
+                guidance: text,
+                guidance_start: 0,
+                kind,
+                moves: 1,
+                visited: &path[..2],
+                objects_at: &nothing,
+            })
+            .unwrap();
+        assert_eq!((&remote.logits, remote.stop), (&want.logits, want.stop), "{episode}");
+        stops.push(remote.stop);
+        rt.block_on(client.end(episode)).unwrap();
+    }
+    assert_ne!(stops[0], stops[1], "the model reads the flag");
 }

@@ -440,6 +440,7 @@ async fn each_model_actor_is_restarted_after_a_crash() {
         heading: 0.0,
         guidance: "Turn right and stop".into(),
         guidance_start: 0,
+        kind: flexvln::agents::flexvln::followers::TextKind::Guidance,
         guidance_index: 0,
         keep_map: true,
         moves: 0,

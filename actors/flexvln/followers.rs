@@ -25,6 +25,7 @@ use std::time::Duration;
 
 use crate::actors::supervision::{ask_actor, supervised_basics, InjectPanic, ModelError, Restarts};
 use crate::agents::flexvln::followers::ensemble::{Follower, FollowerInput, Proposal};
+use crate::agents::flexvln::followers::features::TextKind;
 use crate::agents::flexvln::followers::http::{HttpFollowerClient, StepAt};
 use crate::benchmark::objects::ObjectIndex;
 use crate::env::{NavGraph, NodeIx};
@@ -84,6 +85,8 @@ pub struct Follow {
     pub guidance: String,
     /// Byte offset in `guidance` where the guidance being executed begins.
     pub guidance_start: usize,
+    /// A dataset instruction (follower-only runs) or the planner's guidance.
+    pub kind: TextKind,
     /// Which guidance of the episode this is (0, 1, ...): a remote follower is told about
     /// each new one.
     pub guidance_index: usize,
@@ -112,6 +115,7 @@ impl Handler<Follow> for FollowerActor {
                 heading: m.heading,
                 guidance: &m.guidance,
                 guidance_start: m.guidance_start,
+                kind: m.kind,
                 moves: m.moves,
                 visited: &m.visited,
                 objects_at: &objects_at,
@@ -192,6 +196,7 @@ impl Handler<Follow> for OnnxFollowerActor {
                 heading: m.heading,
                 guidance: &m.guidance,
                 guidance_start: m.guidance_start,
+                kind: m.kind,
                 moves: m.moves,
                 visited: &m.visited,
                 objects_at: &nothing,
@@ -273,6 +278,7 @@ impl Handler<Follow> for HttpFollowerActor {
                 heading: m.heading,
                 instruction: &m.guidance,
                 guidance_start: m.guidance_start,
+                kind: m.kind,
                 guidance_index: m.guidance_index,
                 keep_map: m.keep_map,
                 moves: m.moves,

@@ -14,7 +14,7 @@ use std::sync::Arc;
 use super::ask::{Asker, Role, Stop};
 use super::describe::{self, MoveText, Surroundings};
 use super::followers::arbiter::Arbiter;
-use super::followers::{decide, summed, Choice, Decision, EnsembleMode, Follow};
+use super::followers::{decide, summed, Choice, Decision, EnsembleMode, Follow, TextKind};
 use super::planner::{PlanInput, Planner, PlannerOutput};
 use super::verifier::{Verifier, VerifyInput};
 use super::Shared;
@@ -79,6 +79,8 @@ struct Reading<'t> {
     text: &'t str,
     /// Byte offset in `text` where the guidance being executed begins.
     start: usize,
+    /// The dataset's instruction (followers alone) or the planner's guidance.
+    kind: TextKind,
     /// Which guidance of the episode this is (0, 1, ...).
     index: usize,
     /// `follower.keep_map`: a remote follower forgets its map at each new guidance if false.
@@ -208,6 +210,7 @@ impl<'a> Walk<'a> {
             let reading = Reading {
                 text: &text,
                 start,
+                kind: TextKind::Guidance,
                 index: guidances.len() - 1,
                 keep_map: cfg.follower.keep_map,
             };
@@ -275,6 +278,7 @@ impl<'a> Walk<'a> {
         let reading = Reading {
             text: &instruction,
             start: 0,
+            kind: TextKind::Instruction,
             index: 0,
             keep_map: true,
         };
@@ -300,6 +304,7 @@ impl<'a> Walk<'a> {
             heading: self.heading,
             guidance: reading.text.to_string(),
             guidance_start: reading.start,
+            kind: reading.kind,
             guidance_index: reading.index,
             keep_map: reading.keep_map,
             moves,

@@ -15,7 +15,9 @@
 //! sub-guidances at clause boundaries ([`segments`]), each ending at the ground-truth
 //! viewpoint that its share of the words reaches along the path: the follower gets the
 //! first, walks (the teacher heads for that sub-goal and stops there), then gets all so far
-//! with the next one current, keeping its map, as `flexvln eval` does.
+//! with the next one current, keeping its map, as `flexvln eval` does. Split roll-outs are
+//! marked [`TextKind::Guidance`], whole ones [`TextKind::Instruction`] (a follower-only run's
+//! setting), so a model learns both endings apart.
 //!
 //! Files written to `out/`:
 //!
@@ -35,7 +37,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use super::features::{
-    feature_names, to_logits, FeatureSpec, ModelKind, ParsedInstruction, RowTarget, StepRows, StepState,
+    feature_names, to_logits, FeatureSpec, ModelKind, ParsedInstruction, RowTarget, StepRows, StepState, TextKind,
     FEATURE_VERSION,
 };
 use super::model::FollowerModel;
@@ -152,11 +154,13 @@ pub fn segments(instruction: &str, path_len: usize, parts: usize) -> Option<Vec<
 }
 
 /// One guidance of a roll-out: the text the follower gets (every guidance so far, joined as
-/// the pipeline joins them), where the current one begins, its goal and its move budget.
+/// the pipeline joins them), where the current one begins, what it is (the whole
+/// instruction, or a sub-guidance standing for a planner's), its goal and its move budget.
 #[derive(Debug, Clone)]
 pub struct Guidance {
     pub text: String,
     pub start: usize,
+    pub kind: TextKind,
     pub goal: Option<NodeIx>,
     pub max_moves: usize,
 }
@@ -174,6 +178,7 @@ pub fn guidances(
         None => vec![Guidance {
             text: ep.instruction.clone(),
             start: 0,
+            kind: TextKind::Instruction,
             goal,
             max_moves,
         }],
@@ -190,6 +195,7 @@ pub fn guidances(
                     Guidance {
                         text: text.clone(),
                         start,
+                        kind: TextKind::Guidance,
                         goal: ep.gt_path.get(p.end).and_then(|v| g.ix(v)),
                         max_moves: guidance_moves,
                     }
@@ -223,7 +229,7 @@ pub fn rollout(
     let mut steps = Vec::new();
     let mut reached = Vec::new();
     for guidance in guidances {
-        let ins = ParsedInstruction::parse_at(&guidance.text, guidance.start);
+        let ins = ParsedInstruction::parse_at(&guidance.text, guidance.start, guidance.kind);
         let (goal, max_moves) = (guidance.goal, guidance.max_moves);
         let (c, h) = walk_guidance(
             g, places, spec, &ins, goal, driver, max_moves, record, rng, cur, heading, &mut path, &mut steps,

@@ -12,6 +12,7 @@
 
 use serde::Serialize;
 
+use super::features::TextKind;
 use crate::agents::flexvln::planner::clauses;
 use crate::env::{describe_move, geometry, MoveDirection, NavGraph, NodeIx};
 
@@ -102,6 +103,8 @@ pub struct FollowerInput<'a> {
     /// Byte offset in `guidance` where the guidance being executed begins (0 unless earlier
     /// guidances come before it); a new guidance starts at its own first clause.
     pub guidance_start: usize,
+    /// A dataset instruction (follower-only runs) or the planner's guidance.
+    pub kind: TextKind,
     /// Moves already made for this guidance.
     pub moves: usize,
     /// Viewpoints visited in the episode (the topological map, when kept).

@@ -21,6 +21,12 @@
 //! travelled) are those of that guidance, so a new guidance starts at its own first clause;
 //! the earlier guidances stay in the text as context (their own match block, their words and
 //! clause counts, the distance walked before; and a bag of words for `history`).
+//!
+//! **What the text is** ([`TextKind`]): a whole instruction as a dataset gives it (the
+//! follower-only runs: R2R, REVERIE's `instructions_l` and its short high-level
+//! instructions) or a planner's guidance (the pipeline). Trained on both, a model learns
+//! that a short guidance ends after its few moves, and without this flag it stopped as
+//! early after a short *instruction* too (version 2: REVERIE high-level SR 16.84 → 5.88).
 
 use std::collections::HashMap;
 use std::f64::consts::PI;
@@ -37,7 +43,22 @@ use crate::env::{describe_move, geometry, MoveDirection, NavGraph, NodeIx};
 ///   occurrence of each connective; the vocabulary held function words.
 /// - v2: features of the current guidance, earlier guidances as context (see the module
 ///   doc); every connective occurrence is tried; no function words in the vocabulary.
-pub const FEATURE_VERSION: u32 = 2;
+/// - v3: `is_instruction`: whether the text is a whole dataset instruction or a planner's
+///   guidance ([`TextKind`]).
+pub const FEATURE_VERSION: u32 = 3;
+
+/// What the text a follower gets is: it is told, because the two end differently (a
+/// planner's guidance after its few moves, a dataset instruction where it says).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TextKind {
+    /// A whole navigation instruction as the dataset gives it (follower-only runs).
+    Instruction,
+    /// The planner's guidance, after the earlier ones when they are concatenated (the
+    /// pipeline); the default.
+    #[default]
+    Guidance,
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -73,7 +94,7 @@ impl ModelKind {
 }
 
 /// Names of the per-row features before the model-specific blocks (for `meta.json`).
-pub const ROW_FEATURES: [&str; 53] = [
+pub const ROW_FEATURES: [&str; 54] = [
     "is_stop",
     "sin_turn",
     "cos_turn",
@@ -131,6 +152,7 @@ pub const ROW_FEATURES: [&str; 53] = [
     "earlier_words",
     "earlier_clauses",
     "travelled_before",
+    "is_instruction",
 ];
 const CONTEXT_EXTRA: [&str; 3] = ["stop_in_cur", "stop_in_next", "expected_moves"];
 const HISTORY_EXTRA: usize = 6 * 3 + 3; // last three move directions, sin/cos of last turn, same-as-last flag
@@ -211,6 +233,8 @@ pub struct ParsedInstruction {
     all: Clause,
     /// The earlier guidances as one clause (empty for the first guidance).
     earlier: Clause,
+    /// A dataset instruction or a planner's guidance.
+    pub kind: TextKind,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -236,16 +260,16 @@ impl Clause {
 }
 
 impl ParsedInstruction {
-    /// One instruction (or the first guidance): all of it is current.
-    pub fn parse(instruction: &str) -> ParsedInstruction {
-        ParsedInstruction::parse_at(instruction, 0)
+    /// One text, all of it current: a dataset instruction, or a first guidance.
+    pub fn parse(text: &str, kind: TextKind) -> ParsedInstruction {
+        ParsedInstruction::parse_at(text, 0, kind)
     }
 
     /// `text` is every guidance so far, joined; the current one begins at byte `start` (0
     /// when `text` is a single guidance). The two parts are split into clauses apart, so a
     /// guidance boundary is always a clause boundary. A `start` past the end or inside a
     /// character is moved back to the nearest boundary.
-    pub fn parse_at(text: &str, start: usize) -> ParsedInstruction {
+    pub fn parse_at(text: &str, start: usize, kind: TextKind) -> ParsedInstruction {
         let mut start = start.min(text.len());
         while !text.is_char_boundary(start) {
             start -= 1;
@@ -266,6 +290,7 @@ impl ParsedInstruction {
             words,
             clauses,
             first,
+            kind,
         }
     }
 
@@ -470,6 +495,7 @@ impl FeatureSpec {
             put(row, ins.earlier.tokens.len() as f64 / 40.0);
             put(row, ins.earlier().len() as f64 / 8.0);
             put(row, travelled_before / 15.0);
+            put(row, (ins.kind == TextKind::Instruction) as u8 as f64);
             put(row, cur.stop as u8 as f64);
             put(row, next.stop as u8 as f64);
             put(row, expected / 8.0);
@@ -675,7 +701,7 @@ mod tests {
         let first = "Go forward past the table, turn left at the door.";
         let second = "Go up the stairs and stop at the lamp.";
         let text = format!("{first} {second}");
-        let ins = ParsedInstruction::parse_at(&text, first.len() + 1);
+        let ins = ParsedInstruction::parse_at(&text, first.len() + 1, TextKind::Guidance);
         // The second guidance's first clause at its first move (v1 pointed at clause 0 of
         // the whole text: "go forward past the table").
         assert_eq!(words(&ins.clauses[ins.pointer(0)]), "go up the stair");
@@ -688,15 +714,18 @@ mod tests {
         // Progress is that of the current guidance; the earlier words stay as context.
         assert_eq!(ins.words, text::tokens(second));
         assert_eq!(ins.earlier.tokens, text::tokens(first));
-        assert_eq!(ins.expected_moves(), ParsedInstruction::parse(second).expected_moves());
+        assert_eq!(
+            ins.expected_moves(),
+            ParsedInstruction::parse(second, TextKind::Guidance).expected_moves()
+        );
         // A single guidance is all current; offsets past the end or inside a character are
         // moved back to a boundary.
-        let one = ParsedInstruction::parse(&text);
+        let one = ParsedInstruction::parse(&text, TextKind::Instruction);
         assert_eq!((one.first, one.pointer(0)), (0, 0));
-        assert_eq!(ParsedInstruction::parse_at(&text, 10_000).first, 4);
+        assert_eq!(ParsedInstruction::parse_at(&text, 10_000, TextKind::Guidance).first, 4);
         let accented = "Go past the café. Stop.";
         let at = accented.find('é').unwrap() + 1; // inside the two bytes of é
-        assert_eq!(ParsedInstruction::parse_at(accented, at).first, 1);
+        assert_eq!(ParsedInstruction::parse_at(accented, at, TextKind::Guidance).first, 1);
     }
 
     #[test]

@@ -6,7 +6,7 @@
 //! | request                                  | body                                         | reply                           |
 //! |------------------------------------------|----------------------------------------------|---------------------------------|
 //! | `POST {base}/sessions`                   | [`StartSession`] `{episode, scan, viewpoint, heading}` | [`SessionStarted`] `{session}` |
-//! | `PUT {base}/sessions/{id}/instruction`   | [`SetInstruction`] `{instruction, start, reset_map}` | `{}`                    |
+//! | `PUT {base}/sessions/{id}/instruction`   | [`SetInstruction`] `{instruction, start, reset_map, kind}` | `{}`              |
 //! | `POST {base}/sessions/{id}/step`         | [`StepRequest`] `{viewpoint, heading, moves, candidates: [{viewpoint, heading, elevation, distance}]}` | [`StepReply`] `{logits: [one per candidate], stop}` |
 //! | `DELETE {base}/sessions/{id}`            | —                                            | `{}`                            |
 //!
@@ -17,8 +17,10 @@
 //! characters: Unicode code points, Python's `str` indices), and `reset_map`: true when the
 //! experiment does not keep the map across guidances (`follower.keep_map = false`), so the
 //! server forgets the trajectory it has seen and starts a new map at the next step's
-//! viewpoint. Both fields may be left out (`0` and `false`: what a client before them sent),
-//! and a server that does not know them may ignore them. A reply that is not JSON, or has a
+//! viewpoint; and `kind`: `"instruction"` for a dataset's whole instruction (follower-only
+//! runs), `"guidance"` for the planner's. All three may be left out (`0`, `false` and
+//! `"guidance"`: what a client before them meant), and a server that does not know them may
+//! ignore them. A reply that is not JSON, or has a
 //! logit count different from the candidate count, or a non-finite logit, fails the step
 //! with the server's URL named.
 //!
@@ -34,6 +36,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use super::ensemble::{Follower, FollowerInput, Proposal};
+use super::features::TextKind;
 use super::model::{FollowerModel, OnnxFollower};
 use super::world::FollowerWorld;
 use crate::env::{NavGraph, NodeIx};
@@ -64,6 +67,9 @@ pub struct SetInstruction {
     /// the map across guidances. Default false.
     #[serde(default)]
     pub reset_map: bool,
+    /// A dataset's whole instruction or the planner's guidance (the default).
+    #[serde(default)]
+    pub kind: TextKind,
 }
 
 /// What the reference server keeps of a session (`GET {base}/sessions/{id}`).
@@ -75,6 +81,7 @@ pub struct SessionState {
     pub instruction: String,
     /// In characters, as sent.
     pub start: usize,
+    pub kind: TextKind,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -146,6 +153,8 @@ pub struct StepAt<'a> {
     pub instruction: &'a str,
     /// Byte offset in `instruction` where the current guidance begins.
     pub guidance_start: usize,
+    /// A dataset instruction or the planner's guidance.
+    pub kind: TextKind,
     /// Which guidance of the episode this is (0, 1, ...).
     pub guidance_index: usize,
     /// Whether the map is kept across guidances; if not, a new guidance resets it.
@@ -158,8 +167,8 @@ pub struct StepAt<'a> {
 #[derive(Debug, Clone)]
 struct Sent {
     session: String,
-    /// `None` until the first instruction.
-    guidance: Option<(usize, String, usize)>,
+    /// `None` until the first instruction: index, text, start, kind.
+    guidance: Option<(usize, String, usize, TextKind)>,
 }
 
 /// The client side: one remote session per episode.
@@ -247,6 +256,7 @@ impl HttpFollowerClient {
             heading,
             instruction,
             guidance_start,
+            kind,
             guidance_index,
             keep_map,
             moves,
@@ -269,11 +279,11 @@ impl HttpFollowerClient {
             }
         };
         let session = sent.session.clone();
-        let new_guidance = sent.guidance.as_ref().is_none_or(|(i, _, _)| *i != guidance_index);
+        let new_guidance = sent.guidance.as_ref().is_none_or(|(i, ..)| *i != guidance_index);
         let changed = sent
             .guidance
             .as_ref()
-            .is_none_or(|(_, text, start)| text != instruction || *start != guidance_start);
+            .is_none_or(|(_, text, start, k)| text != instruction || *start != guidance_start || *k != kind);
         if new_guidance || changed {
             let start = super::ensemble::current_guidance(instruction, guidance_start);
             let start = instruction[..instruction.len() - start.len()].chars().count();
@@ -285,10 +295,11 @@ impl HttpFollowerClient {
                         instruction: instruction.to_string(),
                         start,
                         reset_map: new_guidance && !keep_map,
+                        kind,
                     }),
                 )
                 .await?;
-            sent.guidance = Some((guidance_index, instruction.to_string(), guidance_start));
+            sent.guidance = Some((guidance_index, instruction.to_string(), guidance_start, kind));
         }
         self.sessions.insert(episode.to_string(), sent);
         let req = StepRequest {
@@ -335,6 +346,7 @@ struct ServerSession {
     /// Where the current guidance begins in `instruction`: bytes, and characters as sent.
     start: usize,
     start_chars: usize,
+    kind: TextKind,
 }
 
 /// What the reference server keeps: the model and the open sessions.
@@ -462,6 +474,7 @@ fn route(
                     instruction: String::new(),
                     start: 0,
                     start_chars: 0,
+                    kind: TextKind::Guidance,
                 },
             );
             Ok(serde_json::json!({ "session": id }))
@@ -487,6 +500,7 @@ fn route(
                 .map(|(i, _)| i)
                 .unwrap_or(s.instruction.len());
             sess.start_chars = s.start;
+            sess.kind = s.kind;
             sess.instruction = s.instruction;
             if s.reset_map {
                 // A new map from the next step's viewpoint on (follower.keep_map = false).
@@ -513,6 +527,7 @@ fn route(
                 heading: s.heading,
                 guidance: &sess.instruction,
                 guidance_start: sess.start,
+                kind: sess.kind,
                 moves: s.moves,
                 visited: &sess.trajectory,
                 objects_at: &nothing,
@@ -544,6 +559,7 @@ fn route(
                 trajectory: sess.trajectory.iter().map(|&n| g.id(n).to_string()).collect(),
                 instruction: sess.instruction.clone(),
                 start: sess.start_chars,
+                kind: sess.kind,
             };
             serde_json::to_value(state).map_err(|e| (500, e.to_string()))
         }

@@ -41,6 +41,7 @@ pub use config::{EnsembleMode, FollowerConfig};
 pub use ensemble::{
     clause_direction, decide, summed, Choice, Decision, Follower, FollowerInput, KeywordFollower, Proposal,
 };
+pub use features::TextKind;
 
 use std::collections::HashMap;
 use std::path::Path;

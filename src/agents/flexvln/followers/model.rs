@@ -16,7 +16,7 @@ use std::sync::Arc;
 
 use super::ensemble::{Follower, FollowerInput, Proposal};
 use super::features::{
-    to_logits, FeatureSpec, ModelKind, ParsedInstruction, StepRows, StepState, Vocab, FEATURE_VERSION,
+    to_logits, FeatureSpec, ModelKind, ParsedInstruction, StepRows, StepState, TextKind, Vocab, FEATURE_VERSION,
 };
 use super::world::FollowerWorld;
 
@@ -186,7 +186,7 @@ pub struct OnnxFollower {
     model: FollowerModel,
     world: Arc<FollowerWorld>,
     /// Parsed guidance text per (text, byte offset of the current guidance).
-    parsed: HashMap<(String, usize), Arc<ParsedInstruction>>,
+    parsed: HashMap<(String, usize, TextKind), Arc<ParsedInstruction>>,
 }
 
 impl OnnxFollower {
@@ -215,8 +215,14 @@ impl Follower for OnnxFollower {
         }
         let ins = self
             .parsed
-            .entry((input.guidance.to_string(), input.guidance_start))
-            .or_insert_with(|| Arc::new(ParsedInstruction::parse_at(input.guidance, input.guidance_start)))
+            .entry((input.guidance.to_string(), input.guidance_start, input.kind))
+            .or_insert_with(|| {
+                Arc::new(ParsedInstruction::parse_at(
+                    input.guidance,
+                    input.guidance_start,
+                    input.kind,
+                ))
+            })
             .clone();
         let state = StepState {
             graph: input.graph,
