@@ -774,16 +774,10 @@ fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
             .unwrap()
             .status()
             .is_success());
-        let state = |http: reqwest::Client| async move {
-            let s: SessionState = http
-                .get(format!("{}/sessions/{id}", server.url))
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
-            s
+        let at = format!("{}/sessions/{id}", server.url);
+        let state = |http: reqwest::Client| {
+            let at = at.clone();
+            async move { http.get(at).send().await.unwrap().json::<SessionState>().await.unwrap() }
         };
         // No `kind`: a planner's guidance, as before the field.
         assert_eq!(state(http.clone()).await.kind, TextKind::Guidance);
