@@ -254,9 +254,9 @@ struct MockArgs {
     /// Reply with this content instead of echoing the last user message
     #[arg(long)]
     reply: Option<String>,
-    /// Answer the FlexVLN pipeline's prompts with rule-based replies in their formats, as JSON
-    /// when a request carries a reply schema (dry runs and benchmarks of `flexvln eval`
-    /// without a model)
+    /// Answer every agent's prompts (FlexVLN's and NavGPT's) with rule-based replies in their
+    /// formats, as JSON when a request carries a reply schema (dry runs and benchmarks of
+    /// `flexvln eval` without a model)
     #[arg(long, conflicts_with = "reply")]
     flexvln: bool,
 }
@@ -689,7 +689,7 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
         cfg.responder = Responder::fixed(r);
     }
     if args.flexvln {
-        cfg.responder = Responder::from_fn(flexvln::agents::flexvln::scripted::reply);
+        cfg.responder = Responder::from_fn(flexvln::agents::scripted_reply);
     }
     let server = MockServer::spawn_on(cfg, args.port)?;
     println!("{}", server.base_url());

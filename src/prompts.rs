@@ -78,6 +78,16 @@ impl PromptSet {
             .collect()
     }
 
+    /// `name → sha256` of the prompts `keep` selects (a run's manifest holds those its agent
+    /// reads, so adding another agent's prompts changes no run's manifest).
+    pub fn hashes_where(&self, keep: impl Fn(&str) -> bool) -> BTreeMap<String, String> {
+        self.prompts
+            .iter()
+            .filter(|(k, _)| keep(k))
+            .map(|(k, p)| (k.clone(), p.sha256.clone()))
+            .collect()
+    }
+
     /// One hash over the given prompts (their names and contents), for cache keys.
     pub fn hash_of(&self, names: &[&str]) -> Result<String, PromptError> {
         let mut h = Sha256::new();

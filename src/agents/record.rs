@@ -71,6 +71,18 @@ pub struct PlanRecord {
     pub stopped: bool,
 }
 
+/// One step of an agent that decides every move itself (NavGPT's ReAct loop): its reasoning,
+/// the action taken, and the history summary written after it.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StepRecord {
+    pub thought: String,
+    /// The viewpoint id moved to, or `stop`.
+    pub action: String,
+    /// The navigation history after this step (none after `stop` or the last allowed move).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub summary: Option<String>,
+}
+
 /// The result of one episode, whatever the outcome.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct EpisodeRecord {
@@ -78,7 +90,12 @@ pub struct EpisodeRecord {
     pub scan: String,
     pub instruction: String,
     pub trajectory: Vec<Step>,
+    /// FlexVLN's planner steps (empty for NavGPT).
     pub plans: Vec<PlanRecord>,
+    /// NavGPT's ReAct steps (absent for FlexVLN).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub steps: Vec<StepRecord>,
+    /// Calls of the agent's deciding role: FlexVLN's planner, NavGPT's ReAct step.
     pub planner_calls: u32,
     pub arbitrations: u32,
     pub end_reason: EndReason,
@@ -110,6 +127,7 @@ impl EpisodeRecord {
                 elevation: 0.0,
             }],
             plans: Vec::new(),
+            steps: Vec::new(),
             planner_calls: 0,
             arbitrations: 0,
             end_reason: EndReason::Error,

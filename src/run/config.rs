@@ -1,12 +1,14 @@
 //! An experiment file: what `flexvln eval --config` runs. It belongs to the run layer: it
-//! puts together the gateway's `[llm]` ([`crate::llm::config`]), the run's `[run]` (here) and
-//! the FlexVLN agent's sections, each defined in its room (`[perception]`, `[planner]`,
-//! `[verifier]`, `[follower]`, `[locator]`: see [`crate::agents::flexvln`]). Every section is
-//! optional (defaults are the paper's settings); every key is checked
-//! (`deny_unknown_fields`).
+//! puts together the gateway's `[llm]` ([`crate::llm::config`]), the run's `[run]` (here),
+//! which agent runs (`agent`, default `flexvln`) and the agents' sections, each defined in
+//! its room (FlexVLN's `[perception]`, `[planner]`, `[verifier]`, `[follower]`, `[locator]`:
+//! see [`crate::agents::flexvln`]; NavGPT's `[navgpt]`, which also reads `[perception]` and
+//! `[locator]`: see [`crate::agents::navgpt`]). Every section is optional (defaults are the
+//! paper's settings); every key is checked (`deny_unknown_fields`).
 //!
 //! ```toml
 //! extends = "reverie_val_unseen_gpt4o_mini.toml"   # optional: start from this experiment
+//! agent = "navgpt"            # flexvln (default) | navgpt; or [agent] kind = "navgpt"
 //!
 //! [run]
 //! dataset = "reverie"         # reverie | r2r | cvdn | soon
@@ -40,6 +42,8 @@ use crate::agents::flexvln::locator::LocatorConfig;
 use crate::agents::flexvln::perception::{PerceptionConfig, PerceptionSource};
 use crate::agents::flexvln::planner::PlannerConfig;
 use crate::agents::flexvln::verifier::VerifierConfig;
+use crate::agents::navgpt::NavGptConfig;
+use crate::agents::AgentKind;
 use crate::benchmark::DatasetKind;
 use crate::llm::config::{ConfigError, LlmConfig};
 
@@ -138,11 +142,64 @@ pub enum InstructionSource {
     Fine,
 }
 
+/// `agent = "navgpt"` or `[agent] kind = "navgpt"`: which agent the experiment runs.
+/// Written back as the plain string; left out of the effective experiment when it is the
+/// default, so that FlexVLN experiments keep the hash they had before agents were chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct AgentChoice(pub AgentKind);
+
+impl AgentChoice {
+    pub fn is_default(&self) -> bool {
+        self.0 == AgentKind::default()
+    }
+}
+
+impl Serialize for AgentChoice {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.0.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for AgentChoice {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<AgentChoice, D::Error> {
+        use serde::de::Error;
+        let kind = |s: &str| {
+            s.parse::<AgentKind>()
+                .map(AgentChoice)
+                .map_err(|e| D::Error::custom(format!("agent: expected {e}")))
+        };
+        match toml::Value::deserialize(d)? {
+            toml::Value::String(s) => kind(&s),
+            toml::Value::Table(t) => {
+                if let Some(k) = t.keys().find(|k| k.as_str() != "kind") {
+                    return Err(D::Error::custom(format!(
+                        "agent: unknown key `{k}` (expected only `kind`)"
+                    )));
+                }
+                match t.get("kind") {
+                    Some(toml::Value::String(s)) => kind(s),
+                    _ => Err(D::Error::custom(
+                        "agent: expected `kind = \"flexvln\"` or `kind = \"navgpt\"`",
+                    )),
+                }
+            }
+            other => Err(D::Error::custom(format!(
+                "agent: expected \"flexvln\" or \"navgpt\" (or a table with `kind`), found {}",
+                other.type_str()
+            ))),
+        }
+    }
+}
+
 /// An experiment, as its file (and the files it extends) say: the gateway's `[llm]`, the run's
-/// `[run]`, and the FlexVLN agent's sections, one per room.
+/// `[run]`, the agent, and the agents' sections, one per room.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
+    /// First: a plain value must come before the tables when the experiment is written back
+    /// as TOML (a sweep's `config.toml`).
+    #[serde(default, skip_serializing_if = "AgentChoice::is_default")]
+    pub agent: AgentChoice,
     /// Optional only for follower-only runs (`run.mode = "follower"`), which call no LLM.
     #[serde(default)]
     pub llm: LlmConfig,
@@ -158,6 +215,9 @@ pub struct ExperimentConfig {
     pub follower: FollowerConfig,
     #[serde(default)]
     pub locator: LocatorConfig,
+    /// NavGPT's section (left out of the effective experiment when it is the default).
+    #[serde(default, skip_serializing_if = "NavGptConfig::is_default")]
+    pub navgpt: NavGptConfig,
 }
 
 impl ExperimentConfig {
@@ -176,6 +236,22 @@ impl ExperimentConfig {
     pub fn sha256(&self) -> String {
         let canonical = serde_json::to_vec(&serde_json::to_value(self).unwrap_or_default()).unwrap_or_default();
         hex::encode(Sha256::digest(&canonical))
+    }
+
+    /// The agent the experiment runs.
+    pub fn agent(&self) -> AgentKind {
+        self.agent.0
+    }
+
+    /// The NavGPT agent's part of the experiment.
+    pub fn navgpt(&self) -> crate::agents::navgpt::Settings {
+        crate::agents::navgpt::Settings {
+            llm: self.llm.clone(),
+            perception: self.perception.clone(),
+            locator: self.locator.clone(),
+            navgpt: self.navgpt.clone(),
+            max_steps: self.run.max_steps,
+        }
     }
 
     /// The FlexVLN agent's part of the experiment.
@@ -227,6 +303,26 @@ impl ExperimentConfig {
                 "a view size between 32 and 2048 pixels".into(),
             ));
         }
+        if self.agent() == AgentKind::Navgpt {
+            if self.run.mode == RunMode::Follower {
+                return Err(bad(
+                    "run.mode",
+                    "\"flexvln\" with agent = \"navgpt\" (run.mode = \"follower\" runs FlexVLN's followers alone)"
+                        .into(),
+                ));
+            }
+            if let Err((field, expected)) = self.navgpt.check() {
+                return Err(bad(field, expected.into()));
+            }
+            if self.run.instructions == InstructionSource::Fine && self.run.dataset != DatasetName::Reverie {
+                return Err(bad(
+                    "run.instructions",
+                    "\"default\" unless run.dataset = \"reverie\" (only REVERIE has instructions_l)".into(),
+                ));
+            }
+            // The followers' sections are FlexVLN's: NavGPT has none.
+            return Ok(());
+        }
         if self.follower.max_moves == 0 {
             return Err(bad("follower.max_moves", "at least 1".into()));
         }
@@ -276,7 +372,10 @@ impl ExperimentConfig {
     /// The roles this experiment calls an LLM for.
     pub fn roles_needed(&self) -> Vec<&'static str> {
         let reverie = self.run.dataset == DatasetName::Reverie;
-        self.flexvln().roles_needed(reverie)
+        match self.agent() {
+            AgentKind::Flexvln => self.flexvln().roles_needed(reverie),
+            AgentKind::Navgpt => self.navgpt().roles_needed(reverie),
+        }
     }
 
     /// Check that every needed role resolves to a model key (`[llm.roles]` or a model of
@@ -288,7 +387,8 @@ impl ExperimentConfig {
                     path: path.to_path_buf(),
                     field: format!("llm.roles.{role}"),
                     expected: format!(
-                        "a model key for the `{role}` role (the pipeline calls it with this configuration)"
+                        "a model key for the `{role}` role (the {} agent calls it with this configuration)",
+                        self.agent()
                     ),
                 });
             }

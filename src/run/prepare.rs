@@ -23,7 +23,7 @@ use crate::agents::flexvln::followers::world::{FollowerWorld, RegionIndex};
 use crate::agents::flexvln::locator::Ranker;
 use crate::agents::flexvln::perception::precomputed::PrecomputedObservations;
 use crate::agents::flexvln::perception::PerceptionSource;
-use crate::agents::EpisodeRecord;
+use crate::agents::{AgentKind, EpisodeRecord};
 use crate::benchmark::objects::ObjectIndex;
 use crate::benchmark::score::ScoringContext;
 use crate::datadir::DataRoot;
@@ -314,10 +314,11 @@ pub fn prepare(
     let lock = lock_dir(&opts.out, "run")?;
     let mut manifest = json!({
         "config_file": opts.config.display().to_string(),
+        "agent": config.agent().name(),
         "config_sha256": config.sha256(),
         "config_hash": "effective",
         "config": config,
-        "prompts": prompts.hashes(),
+        "prompts": prompts.hashes_where(|name| config.agent().reads_prompt(name)),
         "models": config.llm.models.iter().map(|(k, m)| (k.clone(), m.describe())).collect::<serde_json::Map<_, _>>(),
         "git_revision": git_revision(),
         "dataset": kind.name(),
@@ -386,11 +387,12 @@ pub fn prepare(
     )?;
 
     // What the trained followers read: objects by heading and house regions, per viewpoint.
-    let trained = config.follower.models.iter().any(|m| match m {
-        FollowerSpec::Http(_) => false,
-        FollowerSpec::Builtin(n) => !KEYWORD.contains(&n.as_str()),
-        FollowerSpec::Onnx(_) => true,
-    });
+    let trained = config.agent() == AgentKind::Flexvln
+        && config.follower.models.iter().any(|m| match m {
+            FollowerSpec::Http(_) => false,
+            FollowerSpec::Builtin(n) => !KEYWORD.contains(&n.as_str()),
+            FollowerSpec::Onnx(_) => true,
+        });
     let follower_world = if trained {
         Some(shared.follower_world(&scoring, &objects)?)
     } else {

@@ -22,7 +22,8 @@ use super::prepare::PreparedRun;
 use super::EvalError;
 use crate::actors::gateway::{GatewayFactory, LlmGatewayActor, Status};
 use crate::agents::flexvln::{FlexVln, Parts};
-use crate::agents::Agent;
+use crate::agents::navgpt::NavGpt;
+use crate::agents::{Agent, AgentKind};
 use crate::llm::cache::ResponseCache;
 use crate::llm::config::ConfigError;
 use crate::llm::engine::{EngineError, Engines};
@@ -137,8 +138,9 @@ impl Gateways {
         }
     }
 
-    /// Start `run`'s agent: its gateway front and its model actors (in the current actix
-    /// system). A follower that cannot be loaded is an error naming `follower.models`.
+    /// Start `run`'s agent (the experiment's `agent`): its gateway front and its model
+    /// actors (in the current actix system). A follower that cannot be loaded is an error
+    /// naming `follower.models`.
     pub async fn agent(
         &self,
         run: &PreparedRun,
@@ -150,24 +152,38 @@ impl Gateways {
             .parent()
             .unwrap_or(std::path::Path::new("."))
             .to_path_buf();
-        let agent = FlexVln::start(Parts {
-            settings: run.config.flexvln(),
-            prompts: prompts.clone(),
-            graphs: Arc::new(run.scoring.graphs.clone()),
-            objects: run.objects.clone(),
-            gateway: front.clone(),
-            precomputed: run.precomputed.clone(),
-            embedder: run.embedder.clone(),
-            follower_world: run.follower_world.clone(),
-            config_dir,
-        })
-        .map_err(|e| {
-            EvalError::Config(ConfigError::Field {
-                path: run.config_path.clone(),
-                field: "follower.models".into(),
-                expected: e,
-            })
-        })?;
-        Ok((Arc::new(agent), front))
+        let graphs = Arc::new(run.scoring.graphs.clone());
+        let agent: Arc<dyn Agent> = match run.config.agent() {
+            AgentKind::Flexvln => Arc::new(
+                FlexVln::start(Parts {
+                    settings: run.config.flexvln(),
+                    prompts: prompts.clone(),
+                    graphs,
+                    objects: run.objects.clone(),
+                    gateway: front.clone(),
+                    precomputed: run.precomputed.clone(),
+                    embedder: run.embedder.clone(),
+                    follower_world: run.follower_world.clone(),
+                    config_dir,
+                })
+                .map_err(|e| {
+                    EvalError::Config(ConfigError::Field {
+                        path: run.config_path.clone(),
+                        field: "follower.models".into(),
+                        expected: e,
+                    })
+                })?,
+            ),
+            AgentKind::Navgpt => Arc::new(NavGpt::start(crate::agents::navgpt::Parts {
+                settings: run.config.navgpt(),
+                prompts: prompts.clone(),
+                graphs,
+                objects: run.objects.clone(),
+                gateway: front.clone(),
+                precomputed: run.precomputed.clone(),
+                embedder: run.embedder.clone(),
+            })),
+        };
+        Ok((agent, front))
     }
 }
