@@ -208,20 +208,21 @@ fn a_real_run_is_reported_and_the_page_loads_in_headless_chromium_with_its_plots
     let metrics = read_json(&run.join("metrics.json"));
     let row = md_row(&md, "REVERIE val_unseen", "rvu-mock");
     assert_eq!(
-        row[..5],
+        row[..6],
         [
             "rvu-mock",
+            "flexvln",
             "rvu_mock",
             "mock-model",
             "annotations (oracle objects)†",
             "6 [split: 3,521]"
         ]
     );
-    for (cell, key) in row[5..9].iter().zip(["tl", "osr", "sr", "spl"]) {
+    for (cell, key) in row[6..10].iter().zip(["tl", "osr", "sr", "spl"]) {
         assert_eq!(cell, &format!("{:.2}", metrics[key].as_f64().unwrap()), "{key}");
     }
     assert_eq!(
-        row[9..],
+        row[10..],
         ["–", "–"],
         "navigation only (ranker = none): no grounding metrics"
     );
@@ -463,6 +464,7 @@ fn finished_partial_and_resumed_runs_are_labelled_and_scored_from_their_records(
     assert_eq!(
         row[1..],
         [
+            "flexvln",
             "toy_gpt4o_mini",
             "gpt-4o-mini",
             "annotations (oracle objects)†",
@@ -477,10 +479,10 @@ fn finished_partial_and_resumed_runs_are_labelled_and_scored_from_their_records(
     );
     let row = md_row(&md, "REVERIE toy", "partial");
     // Recomputed per episode from the two whole records: TL (7 + 3) / 2, SR 1/2, SPL 5/7/2.
-    assert_eq!(row[4..9], ["2 of 3 (partial)", "5.00", "50.00", "50.00", "35.71"]);
+    assert_eq!(row[5..10], ["2 of 3 (partial)", "5.00", "50.00", "50.00", "35.71"]);
     let row = md_row(&md, "REVERIE toy", "resumed");
     assert_eq!(
-        row[4..6],
+        row[5..7],
         ["2 of 3 (partial)", "1.50"],
         "the stale metrics.json (TL 99) is not used"
     );
@@ -523,7 +525,7 @@ fn finished_partial_and_resumed_runs_are_labelled_and_scored_from_their_records(
     let o = report(&data, &[&lying], &out);
     assert!(o.status.success(), "{}", stderr(&o));
     let md = std::fs::read_to_string(out.with_extension("md")).unwrap();
-    assert_eq!(md_row(&md, "REVERIE toy", "lying")[7], "90.00");
+    assert_eq!(md_row(&md, "REVERIE toy", "lying")[8], "90.00");
     assert!(
         md.contains("metrics.json's sr (90.0000) differs from the records' (33.3333)"),
         "{md}"

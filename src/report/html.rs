@@ -231,7 +231,23 @@ fn episode_block(
         escape_html(rec.end_reason.as_str()),
         rec.error.as_deref().map(|e| format!(" ({})", escape_html(e))).unwrap_or_default()
     );
-    if rec.plans.is_empty() {
+    if !rec.steps.is_empty() {
+        // An agent that picks each viewpoint itself (NavGPT): its ReAct steps.
+        s.push_str("<ol class=\"guidances\">");
+        for st in &rec.steps {
+            let _ = write!(
+                s,
+                "<li class=\"feasible\"><span class=\"dir\">{}</span> {}{}</li>",
+                escape_html(&st.action),
+                escape_html(&st.thought),
+                st.summary
+                    .as_deref()
+                    .map(|h| format!(" <span class=\"meta\">— history: {}</span>", escape_html(h)))
+                    .unwrap_or_default()
+            );
+        }
+        s.push_str("</ol>");
+    } else if rec.plans.is_empty() {
         s.push_str("<p>No guidance was issued.</p>");
     } else {
         s.push_str("<ol class=\"guidances\">");

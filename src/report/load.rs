@@ -27,6 +27,9 @@ use crate::run::parse_episode_records;
 /// What the manifest of a run says about it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunManifest {
+    /// The agent that ran (`manifest.agent`; `flexvln` for runs made before agents were
+    /// chosen).
+    pub agent: String,
     pub dataset: DatasetKind,
     pub split: String,
     /// The experiment file the run was started with.
@@ -152,7 +155,13 @@ impl RunManifest {
             .get("shard")
             .filter(|s| !s.is_null())
             .map(|s| (s["index"].as_u64().unwrap_or(0), s["count"].as_u64().unwrap_or(0)));
+        let agent = match m.get("agent") {
+            None | Some(Value::Null) => "flexvln".to_string(),
+            Some(Value::String(a)) => a.clone(),
+            Some(_) => return Err(field_error(path, "agent", "the agent's name (a string)")),
+        };
         Ok(RunManifest {
+            agent,
             dataset,
             split: string("split")?,
             config_file: m.get("config_file").and_then(Value::as_str).unwrap_or("").to_string(),

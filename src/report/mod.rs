@@ -154,12 +154,14 @@ pub fn build(root: &DataRoot, opts: &ReportOptions) -> Result<Report, ReportErro
     })
 }
 
-/// The tables of the page, in order: runs, metrics, cost, cost by role, latency, outcomes.
+/// The tables of the page, in order: runs, metrics, cost, agents side by side, cost by role,
+/// latency, outcomes.
 fn all_tables(runs: &[AnalysedRun]) -> Vec<Table> {
     let summaries: Vec<RunSummary> = runs.iter().map(|r| r.summary.clone()).collect();
     let mut out = vec![runs_table(runs)];
     out.extend(tables::metric_tables(&summaries));
     out.push(tables::cost_table(&summaries));
+    out.push(tables::agent_table(&summaries));
     out.push(tables::role_table(&summaries));
     out.push(tables::latency_table(&summaries));
     out.push(tables::outcome_table(&summaries));
@@ -371,6 +373,8 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
     };
     let summary = RunSummary {
         name: f.name.clone(),
+        agent: f.manifest.agent.clone(),
+        episode_s: f.records.iter().map(|r| r.elapsed_s).sum(),
         config: f.manifest.config_name(),
         llm: llm_label(&f.manifest.roles),
         perception: f.manifest.perception_source.clone(),

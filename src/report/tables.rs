@@ -229,6 +229,10 @@ pub fn latency_by_model(calls: &[CallRecord]) -> Vec<ModelLatency> {
 pub struct RunSummary {
     /// The run directory's name.
     pub name: String,
+    /// The agent that ran (`flexvln`, `navgpt`).
+    pub agent: String,
+    /// Seconds from start to record, summed over the recorded episodes.
+    pub episode_s: f64,
     /// The experiment file's stem.
     pub config: String,
     /// The LLMs, e.g. `gpt-4o` or `gpt-4o (planner, verifier); gpt-4o-mini (arbiter)`.
@@ -365,7 +369,7 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             let group: Vec<&RunSummary> = runs.iter().filter(|r| r.dataset == kind && r.split == split).collect();
             let reconstructed = group.iter().any(|r| r.reconstructed);
             let spec = paper_columns(kind);
-            let mut columns = vec![col("Run", Align::Left), col("Config", Align::Left), col("LLM", Align::Left), col("Perception", Align::Left), col("Episodes", Align::Right)];
+            let mut columns = vec![col("Run", Align::Left), col("Agent", Align::Left), col("Config", Align::Left), col("LLM", Align::Left), col("Perception", Align::Left), col("Episodes", Align::Right)];
             let lead = columns.len();
             let mut groups = Vec::new();
             for (g, cols) in &spec {
@@ -387,7 +391,7 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
                         }
                         None => r.perception.clone(),
                     };
-                    let mut row = vec![r.name.clone(), r.config.clone(), r.llm.clone(), perception, episodes_cell(r)];
+                    let mut row = vec![r.name.clone(), r.agent.clone(), r.config.clone(), r.llm.clone(), perception, episodes_cell(r)];
                     for (_, cols) in &spec {
                         row.extend(cols.iter().map(|(k, _)| r.metrics.get(*k).map(|v| fixed(*v, 2)).unwrap_or_else(|| "–".into())));
                     }
@@ -477,6 +481,71 @@ pub fn cost_table(runs: &[RunSummary]) -> Table {
         rows,
         notes: vec![
             "From ledger.jsonl, one record per call. Total tokens: prompt + completion of the calls that reached the provider (cache hits are free and not counted). Inf. time: the provider's answer time summed over calls (calls run concurrently, so it exceeds the wall time). Wall: from the run's start to its last ledger record (downtime included for resumed runs).".into(),
+        ],
+    }
+}
+
+/// The paper's Table XII: the agents side by side, one row per agent (and dataset and
+/// split), summed over its runs from their ledgers and records: LLM calls, tokens, cost and
+/// time, in total and per episode.
+pub fn agent_table(runs: &[RunSummary]) -> Table {
+    let columns = vec![
+        col("Agent", Align::Left),
+        col("Dataset", Align::Left),
+        col("Runs", Align::Right),
+        col("Episodes", Align::Right),
+        col("LLM calls", Align::Right),
+        col("Total tokens", Align::Right),
+        col("Cost ($)", Align::Right),
+        col("Inf. time (min)", Align::Right),
+        col("Calls / episode", Align::Right),
+        col("Tokens / episode", Align::Right),
+        col("Cost / episode ($)", Align::Right),
+        col("Episode time (s)", Align::Right),
+    ];
+    let mut groups: Vec<((String, DatasetKind, String), Vec<&RunSummary>)> = Vec::new();
+    for r in runs {
+        let key = (r.agent.clone(), r.dataset, r.split.clone());
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, g)) => g.push(r),
+            None => groups.push((key, vec![r])),
+        }
+    }
+    let rows = groups
+        .iter()
+        .map(|((agent, kind, split), g)| {
+            let episodes: usize = g.iter().map(|r| r.episodes).sum();
+            let calls: u64 = g.iter().map(|r| r.ledger.total.calls).sum();
+            let tokens: u64 = g.iter().map(|r| r.ledger.total.total_tokens()).sum();
+            let cost: f64 = g.iter().map(|r| r.ledger.total.cost_usd).sum();
+            let inference: f64 = g.iter().map(|r| r.ledger.total.inference_s).sum();
+            let elapsed: f64 = g.iter().map(|r| r.episode_s).sum();
+            let per = |x: f64| if episodes > 0 { x / episodes as f64 } else { 0.0 };
+            vec![
+                agent.clone(),
+                format!("{} {split}", dataset_title(*kind)),
+                g.len().to_string(),
+                thousands(episodes as u64),
+                thousands(calls),
+                thousands(tokens),
+                dollars(cost),
+                minutes(inference),
+                format!("{:.1}", per(calls as f64)),
+                thousands(per(tokens as f64).round() as u64),
+                dollars(per(cost)),
+                format!("{:.1}", per(elapsed)),
+            ]
+        })
+        .collect();
+    Table {
+        id: "cost-agents".into(),
+        title: "Agents side by side (the paper's Table XII)".into(),
+        groups: Vec::new(),
+        lead: 0,
+        columns,
+        rows,
+        notes: vec![
+            "One row per agent and split, summed over its runs. Calls and tokens: ledger.jsonl, as in the cost table (re-asks and cache hits are calls; cache hits cost no tokens). Episode time: seconds from an episode's start to its record, averaged (episodes run concurrently, so it is not the run's wall time over its episodes). The paper's Table XII, GPT-4o-mini on the ablation set: NavGPT 1,430 calls, 3,288,733 tokens, $0.58, 70 min; FlexVLN 692 calls, 405,853 tokens, $0.08, 34 min (100 episodes).".into(),
         ],
     }
 }
@@ -711,6 +780,8 @@ mod tests {
     fn run(name: &str, kind: DatasetKind, metrics: &[(&str, f64)]) -> RunSummary {
         RunSummary {
             name: name.into(),
+            agent: "flexvln".into(),
+            episode_s: 0.0,
             config: "cfg".into(),
             llm: "gpt-4o-mini".into(),
             perception: "annotations".into(),
@@ -758,6 +829,7 @@ mod tests {
             names,
             [
                 "Run",
+                "Agent",
                 "Config",
                 "LLM",
                 "Perception",
@@ -774,10 +846,11 @@ mod tests {
             t.groups,
             vec![("Navigation".to_string(), 4), ("Grounding".to_string(), 2)]
         );
-        assert_eq!(t.rows[0][5..], ["12.35", "70.59", "32.94", "24.34", "22.75", "16.10"]);
-        assert_eq!(t.rows[0][3], "annotations (oracle objects)†");
-        assert_eq!(t.rows[1][4], "5 of 20 (partial) [split: 3,521]");
-        assert_eq!(t.rows[1][5], "–", "a metric the run does not have");
+        assert_eq!(t.rows[0][6..], ["12.35", "70.59", "32.94", "24.34", "22.75", "16.10"]);
+        assert_eq!(t.rows[0][1], "flexvln");
+        assert_eq!(t.rows[0][4], "annotations (oracle objects)†");
+        assert_eq!(t.rows[1][5], "5 of 20 (partial) [split: 3,521]");
+        assert_eq!(t.rows[1][6], "–", "a metric the run does not have");
         assert!(
             t.notes
                 .iter()
@@ -791,11 +864,11 @@ mod tests {
         assert_eq!(lines[0], "### REVERIE val_unseen");
         assert_eq!(
             lines[2],
-            "| Run | Config | LLM | Perception | Episodes | TL | OSR↑ | SR↑ | SPL↑ | RGS↑ | RGSPL↑ |"
+            "| Run | Agent | Config | LLM | Perception | Episodes | TL | OSR↑ | SR↑ | SPL↑ | RGS↑ | RGSPL↑ |"
         );
-        assert_eq!(lines[3], "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|");
+        assert_eq!(lines[3], "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|");
         assert!(
-            lines[4].starts_with("| a | cfg | gpt-4o-mini | annotations (oracle objects)† | 3,521 | 12.35 |"),
+            lines[4].starts_with("| a | flexvln | cfg | gpt-4o-mini | annotations (oracle objects)† | 3,521 | 12.35 |"),
             "{}",
             lines[4]
         );
@@ -837,11 +910,11 @@ mod tests {
                 "R2R val_seen"
             ]
         );
-        assert_eq!(t[0].rows[0][5..], ["30.00", "3.63"]);
+        assert_eq!(t[0].rows[0][6..], ["30.00", "3.63"]);
         assert!(t[0].notes.iter().any(|n| n.contains("reconstructed by flexvln")));
         assert_eq!(t[1].rows.len(), 2, "one row per run");
         assert!(t[1].groups.is_empty(), "R2R's table has no groups");
-        let heads: Vec<&str> = t[1].columns[5..].iter().map(|c| c.name.as_str()).collect();
+        let heads: Vec<&str> = t[1].columns[6..].iter().map(|c| c.name.as_str()).collect();
         assert_eq!(heads, ["TL", "NE↓", "SR↑", "OSR↑", "SPL↑", "nDTW↑"]);
         assert_eq!(t[1].notes.last().unwrap(), "SR, OSR, SPL, nDTW in %; TL, NE in metres.");
     }

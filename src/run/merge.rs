@@ -31,6 +31,11 @@ pub struct MergeSummary {
     pub missing: Vec<String>,
 }
 
+/// The agent a manifest records (`flexvln` for runs made before agents were chosen).
+pub fn manifest_agent(m: &serde_json::Value) -> String {
+    m["agent"].as_str().unwrap_or("flexvln").to_string()
+}
+
 /// What makes two runs the same experiment.
 const SAME: [&str; 5] = ["config_sha256", "prompts", "models", "dataset", "split"];
 
@@ -46,8 +51,19 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
     let base_ids: HashSet<String> = manifest_episodes(&base).unwrap_or_default().into_iter().collect();
     let mut selection: Vec<String> = Vec::new();
     let mut selected: HashSet<String> = HashSet::new();
+    let base_agent = manifest_agent(&base);
     for dir in runs {
         let m = read_manifest(dir)?;
+        // Named first: a mix of agents also differs in its config hash, but that says less.
+        let agent = manifest_agent(&m);
+        if agent != base_agent {
+            return Err(EvalError::Selection(format!(
+                "{}: not a shard of the same run as {}: it ran agent `{agent}`, {} ran `{base_agent}` (merge joins one agent's runs; `flexvln report` shows agents side by side)",
+                dir.display(),
+                first.display(),
+                first.display()
+            )));
+        }
         let differ = differences(&m, &base, &SAME);
         if !differ.is_empty() {
             return Err(EvalError::Selection(format!(

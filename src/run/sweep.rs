@@ -657,6 +657,8 @@ fn config_differences(stored: &Path, now: &ExperimentConfig) -> Vec<String> {
 #[derive(Debug, Clone, Serialize)]
 pub struct SummaryRow {
     pub name: String,
+    /// The agent the run's experiment names (`flexvln`, `navgpt`).
+    pub agent: String,
     /// `finished`, `stopped` (some episodes not recorded: a fatal error), `skipped` (done
     /// before this session) or `failed` (its results could not be written).
     pub status: String,
@@ -685,6 +687,7 @@ pub struct SweepSummary {
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanRow {
     pub name: String,
+    pub agent: String,
     pub source: String,
     pub overrides: Vec<String>,
     pub dataset: String,
@@ -707,7 +710,7 @@ impl SweepSummary {
             })
             .collect();
         let width = self.rows.iter().map(|r| r.name.len()).max().unwrap_or(3).max(3);
-        let mut s = format!("{:<width$}  {:<8} {:>9}", "run", "status", "episodes");
+        let mut s = format!("{:<width$}  {:<7} {:<8} {:>9}", "run", "agent", "status", "episodes");
         for k in &keys {
             s.push_str(&format!(" {:>7}", k.to_uppercase()));
         }
@@ -717,8 +720,9 @@ impl SweepSummary {
         ));
         for r in &self.rows {
             s.push_str(&format!(
-                "{:<width$}  {:<8} {:>9}",
+                "{:<width$}  {:<7} {:<8} {:>9}",
                 r.name,
+                r.agent,
                 r.status,
                 format!("{}/{}", r.episodes, r.selected)
             ));
@@ -744,8 +748,8 @@ impl SweepSummary {
 pub fn plan_table(rows: &[PlanRow]) -> String {
     let width = rows.iter().map(|r| r.name.len()).max().unwrap_or(3).max(3);
     let mut s = format!(
-        "{:<width$}  {:<8} {:>9}  {:<28} overrides\n",
-        "run", "state", "episodes", "experiment"
+        "{:<width$}  {:<7} {:<8} {:>9}  {:<28} overrides\n",
+        "run", "agent", "state", "episodes", "experiment"
     );
     for r in rows {
         let progress = if r.state == RunState::New {
@@ -754,8 +758,9 @@ pub fn plan_table(rows: &[PlanRow]) -> String {
             format!("{}/{}", r.recorded, r.episodes)
         };
         s.push_str(&format!(
-            "{:<width$}  {:<8} {:>9}  {:<28} {}\n",
+            "{:<width$}  {:<7} {:<8} {:>9}  {:<28} {}\n",
             r.name,
+            r.agent,
             format!("{:?}", r.state).to_lowercase(),
             progress,
             r.source,
@@ -796,6 +801,7 @@ pub fn plan(root: &DataRoot, opts: &SweepOptions) -> Result<(Sweep, Vec<PlanRow>
         let (state, recorded, selected) = state_of(&opts.out.join(&run.name))?;
         rows.push(PlanRow {
             name: run.name.clone(),
+            agent: run.config.agent().name().to_string(),
             source: run.source.display().to_string(),
             overrides: run.overrides.iter().map(|(k, v)| format!("{k} = {v}")).collect(),
             dataset: run.config.run.dataset.kind().name().to_string(),
@@ -872,7 +878,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
         let dir = opts.out.join(&r.name);
         let (state, recorded, selected) = state_of(&dir)?;
         if state == RunState::Done {
-            rows[i] = Some(skipped_row(&r.name, &dir, recorded, selected));
+            rows[i] = Some(skipped_row(r, &dir, recorded, selected));
             continue;
         }
         std::fs::create_dir_all(&dir).map_err(|e| invalid(&dir, e))?;
@@ -929,6 +935,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
                 let t = &s.ledger.total;
                 SummaryRow {
                     name: r.name.clone(),
+                    agent: r.config.agent().name().to_string(),
                     status: if recorded == selected {
                         "finished".into()
                     } else {
@@ -947,7 +954,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
             Err(e) => SummaryRow {
                 status: "failed".into(),
                 error: Some(e.to_string()),
-                ..skipped_row(&r.name, &dir, recorded, selected)
+                ..skipped_row(r, &dir, recorded, selected)
             },
         });
     }
@@ -1014,7 +1021,7 @@ fn check_resume(sweep: &Sweep, opts: &SweepOptions, manifest: &mut Value) -> Res
 }
 
 /// The row of a run this session did not execute, from its directory.
-fn skipped_row(name: &str, dir: &Path, recorded: usize, selected: usize) -> SummaryRow {
+fn skipped_row(run: &PlannedRun, dir: &Path, recorded: usize, selected: usize) -> SummaryRow {
     let metrics = std::fs::read(dir.join("metrics.json"))
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok())
@@ -1024,7 +1031,8 @@ fn skipped_row(name: &str, dir: &Path, recorded: usize, selected: usize) -> Summ
         .unwrap_or_default();
     let t = &ledger.total;
     SummaryRow {
-        name: name.to_string(),
+        name: run.name.clone(),
+        agent: run.config.agent().name().to_string(),
         status: "skipped".into(),
         episodes: recorded,
         selected,
