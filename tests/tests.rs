@@ -12,6 +12,7 @@ mod env;
 mod followers;
 mod llm;
 mod metrics;
+mod navgpt;
 mod official;
 mod pipeline;
 mod rate_limits;
