@@ -614,7 +614,7 @@ fn the_template_history_needs_no_summary_call() {
 // Agents side by side: config, merge, sweep, report.
 
 #[test]
-fn the_agent_key_takes_a_name_or_a_table_and_bad_values_name_the_file() {
+fn the_agent_key_names_the_agent_and_bad_values_name_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("e.toml");
     let load = |text: &str| {
@@ -627,19 +627,19 @@ fn the_agent_key_takes_a_name_or_a_table_and_bad_values_name_the_file() {
         load(&format!("agent = \"navgpt\"\n{model}")).unwrap().agent(),
         AgentKind::Navgpt
     );
-    assert_eq!(
-        load(&format!("{model}[agent]\nkind = \"navgpt\"\n")).unwrap().agent(),
-        AgentKind::Navgpt
-    );
     let e = load(&format!("agent = \"mapgpt\"\n{model}")).unwrap_err().to_string();
     assert!(
-        e.contains("e.toml") && e.contains("\"flexvln\", \"navgpt\"") && e.contains("mapgpt"),
+        e.contains("e.toml") && e.contains("`flexvln` or `navgpt`") && e.contains("mapgpt"),
         "{e}"
     );
-    let e = load(&format!("{model}[agent]\nkind = \"navgpt\"\nsteps = 3\n"))
+    let e = load(&format!("{model}[agent]\nkind = \"navgpt\"\n"))
         .unwrap_err()
         .to_string();
-    assert!(e.contains("steps"), "{e}");
+    // A table is no agent name: the error points at its line.
+    assert!(
+        e.contains("e.toml") && e.contains("line 5") && e.contains("expected `flexvln` or `navgpt`"),
+        "{e}"
+    );
     let e = load(&format!("agent = \"navgpt\"\n{model}[navgpt]\nmax_steps = 0\n"))
         .unwrap_err()
         .to_string();
@@ -667,6 +667,13 @@ fn the_agent_key_takes_a_name_or_a_table_and_bad_values_name_the_file() {
     let nav = load(&format!("agent = \"navgpt\"\n{model}[navgpt]\nmax_steps = 4\n")).unwrap();
     let back: ExperimentConfig = toml::from_str(&toml::to_string(&nav).unwrap()).unwrap();
     assert_eq!(back, nav);
+    // A sweep's config.toml spells the defaults out, and reads back the same.
+    let text = flexvln::run::sweep::effective_experiment_toml(&flex);
+    assert!(
+        text.starts_with("agent = \"flexvln\"") && text.contains("[navgpt]"),
+        "{text}"
+    );
+    assert_eq!(toml::from_str::<ExperimentConfig>(&text).unwrap(), flex);
     assert_ne!(nav.sha256(), flex.sha256());
 }
 

@@ -40,7 +40,7 @@ pub trait Agent: Send + Sync {
     fn inject_panics(&self);
 }
 
-/// Which agent an experiment runs (`agent = "..."`, or `[agent] kind = "..."`).
+/// Which agent an experiment runs (`agent = "..."`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum AgentKind {
@@ -53,6 +53,11 @@ pub enum AgentKind {
 
 impl AgentKind {
     pub const ALL: [AgentKind; 2] = [AgentKind::Flexvln, AgentKind::Navgpt];
+
+    /// Whether this is the default agent (FlexVLN).
+    pub fn is_default(&self) -> bool {
+        *self == AgentKind::default()
+    }
 
     /// The name in experiment files, manifests and reports.
     pub fn name(self) -> &'static str {

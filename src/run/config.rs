@@ -8,7 +8,7 @@
 //!
 //! ```toml
 //! extends = "reverie_val_unseen_gpt4o_mini.toml"   # optional: start from this experiment
-//! agent = "navgpt"            # flexvln (default) | navgpt; or [agent] kind = "navgpt"
+//! agent = "navgpt"            # flexvln (default) | navgpt
 //!
 //! [run]
 //! dataset = "reverie"         # reverie | r2r | cvdn | soon
@@ -142,64 +142,17 @@ pub enum InstructionSource {
     Fine,
 }
 
-/// `agent = "navgpt"` or `[agent] kind = "navgpt"`: which agent the experiment runs.
-/// Written back as the plain string; left out of the effective experiment when it is the
-/// default, so that FlexVLN experiments keep the hash they had before agents were chosen.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct AgentChoice(pub AgentKind);
-
-impl AgentChoice {
-    pub fn is_default(&self) -> bool {
-        self.0 == AgentKind::default()
-    }
-}
-
-impl Serialize for AgentChoice {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(self.0.name())
-    }
-}
-
-impl<'de> Deserialize<'de> for AgentChoice {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<AgentChoice, D::Error> {
-        use serde::de::Error;
-        let kind = |s: &str| {
-            s.parse::<AgentKind>()
-                .map(AgentChoice)
-                .map_err(|e| D::Error::custom(format!("agent: expected {e}")))
-        };
-        match toml::Value::deserialize(d)? {
-            toml::Value::String(s) => kind(&s),
-            toml::Value::Table(t) => {
-                if let Some(k) = t.keys().find(|k| k.as_str() != "kind") {
-                    return Err(D::Error::custom(format!(
-                        "agent: unknown key `{k}` (expected only `kind`)"
-                    )));
-                }
-                match t.get("kind") {
-                    Some(toml::Value::String(s)) => kind(s),
-                    _ => Err(D::Error::custom(
-                        "agent: expected `kind = \"flexvln\"` or `kind = \"navgpt\"`",
-                    )),
-                }
-            }
-            other => Err(D::Error::custom(format!(
-                "agent: expected \"flexvln\" or \"navgpt\" (or a table with `kind`), found {}",
-                other.type_str()
-            ))),
-        }
-    }
-}
-
 /// An experiment, as its file (and the files it extends) say: the gateway's `[llm]`, the run's
 /// `[run]`, the agent, and the agents' sections, one per room.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentConfig {
-    /// First: a plain value must come before the tables when the experiment is written back
-    /// as TOML (a sweep's `config.toml`).
-    #[serde(default, skip_serializing_if = "AgentChoice::is_default")]
-    pub agent: AgentChoice,
+    /// `agent = "navgpt"`: which agent runs (default `flexvln`). Left out of the effective
+    /// experiment when it is the default, so FlexVLN experiments keep the hash they had before
+    /// agents were chosen. First: a plain value must come before the tables when the
+    /// experiment is written back as TOML (a sweep's `config.toml`).
+    #[serde(default, skip_serializing_if = "AgentKind::is_default")]
+    pub agent: AgentKind,
     /// Optional only for follower-only runs (`run.mode = "follower"`), which call no LLM.
     #[serde(default)]
     pub llm: LlmConfig,
@@ -240,7 +193,7 @@ impl ExperimentConfig {
 
     /// The agent the experiment runs.
     pub fn agent(&self) -> AgentKind {
-        self.agent.0
+        self.agent
     }
 
     /// The NavGPT agent's part of the experiment.

@@ -541,7 +541,16 @@ fn config_text(sweep: &Sweep, run: &PlannedRun) -> String {
 /// model's `limiter` when it is the local default, and optional keys that are unset).
 /// `docs/configuration.md` is checked against it (tests/config_doc.rs).
 pub fn effective_experiment_toml(config: &ExperimentConfig) -> String {
-    toml::to_string(config).unwrap_or_default()
+    // The agent and NavGPT's section are left out of the experiment's hash when they are the
+    // defaults (FlexVLN experiments keep their hashes); here they are spelt out too.
+    let Ok(mut t) = toml::Table::try_from(config) else {
+        return String::new();
+    };
+    t.entry("agent").or_insert_with(|| config.agent().name().into());
+    if let Ok(n) = toml::Value::try_from(&config.navgpt) {
+        t.entry("navgpt").or_insert(n);
+    }
+    toml::to_string(&t).unwrap_or_default()
 }
 
 /// How `flexvln sweep` runs.

@@ -2,7 +2,7 @@
 //! published settings).
 //!
 //! ```toml
-//! agent = "navgpt"            # or [agent] kind = "navgpt"
+//! agent = "navgpt"
 //!
 //! [navgpt]
 //! max_steps = 10              # ReAct steps per episode (NavGPT's --max_iterations); run.max_steps caps moves too
