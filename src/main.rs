@@ -41,7 +41,7 @@ enum Command {
     Baseline(BaselineArgs),
     /// Print a split's episodes as JSON lines (what the loaders built, e.g. CVDN-target)
     Episodes(EpisodesArgs),
-    /// Run a split with the FlexVLN pipeline into a run directory
+    /// Run a split with the experiment's agent (FlexVLN, or NavGPT with `agent = "navgpt"`) into a run directory
     Eval(EvalArgs),
     /// Run a grid of experiments as one session (one gateway, cache and rate limit), each in
     /// its own run directory; resumable as a whole
