@@ -89,10 +89,18 @@ fn react_replies_are_read_strictly_in_every_form_navgpt_writes() {
 #[test]
 fn react_json_replies_follow_the_schema_with_the_candidates_as_an_enum() {
     let c = ids(&["a1", "b2"]);
-    let s = react::schema(&c);
+    let s = react::schema(&c, true);
     assert_eq!(
         s.schema["properties"]["action"]["enum"],
         serde_json::json!(["a1", "b2", "stop"])
+    );
+    assert_eq!(
+        react::schema(&c, false).schema["properties"]["action"]["enum"],
+        serde_json::json!(["a1", "b2"])
+    );
+    assert_eq!(
+        react::schema(&[], false).schema["properties"]["action"]["enum"],
+        serde_json::json!(["stop"])
     );
     assert_eq!(s.schema["required"], serde_json::json!(["thought", "action"]));
     let r = react::parse(r#"{"thought": "go", "action": "b2"}"#, &c).unwrap();
@@ -423,17 +431,49 @@ fn a_full_episode_walks_the_graph_summarises_each_move_and_stops() {
 }
 
 #[test]
-fn stop_at_the_first_step_leaves_the_agent_at_the_start() {
-    let toy = Toy::new(|b| position(b).unwrap_or_else(|| "Thought: the sofa is here.\nAction: stop".into()));
+fn stop_ends_the_walk_but_not_before_the_first_move() {
+    // Stop whenever asked first; moved to the first candidate when re-asked.
+    let toy = Toy::new(|b| {
+        if let Some(p) = position(b) {
+            return p;
+        }
+        if role(b) == "summary" {
+            return "History: moved once.".into();
+        }
+        if b["messages"].as_array().map(Vec::len).unwrap_or(0) > 2 {
+            let user = text_of(b, 1);
+            let nav = user.split("Navigable viewpoints: '").nth(1).unwrap();
+            return format!("Thought: then I move.\nAction: {}", nav.split('\'').next().unwrap());
+        }
+        "Thought: the sofa is here.\nAction: stop".into()
+    });
     let s = toy.eval("", &["1_7_0", "2_8_0"], "run");
     assert_eq!(s.end_reasons.get("finished"), Some(&2));
     for r in records(&toy.dir.path().join("run")) {
-        assert_eq!(r.trajectory.len(), 1);
-        assert_eq!(r.steps.len(), 1);
-        assert_eq!(r.steps[0].thought, "the sofa is here.");
+        assert_eq!(r.trajectory.len(), 2, "one move, then stop");
+        assert_eq!(r.steps.len(), 2);
+        assert_eq!(r.steps[0].thought, "then I move.");
+        assert_eq!(
+            (r.steps[1].action.as_str(), r.steps[1].thought.as_str()),
+            ("stop", "the sofa is here.")
+        );
+        assert!(r.steps[1].summary.is_none());
     }
-    assert!(!s.ledger.by_role.contains_key("navgpt_summary"));
-    assert_eq!(s.ledger.by_role["navgpt"].calls, 2);
+    // Per episode: the refused stop, its re-ask, the stop; one summary.
+    assert_eq!(s.ledger.by_role["navgpt"].calls, 6);
+    assert_eq!(s.ledger.by_role["navgpt"].reasks, 2);
+    assert_eq!(s.ledger.by_role["navgpt_summary"].calls, 2);
+    let reask = toy
+        .server
+        .requests()
+        .into_iter()
+        .find(|r| role(&r.body) == "step" && r.body["messages"].as_array().unwrap().len() == 4)
+        .unwrap();
+    assert!(
+        text_of(&reask.body, 3).contains("navigation starts with a move"),
+        "{}",
+        reask.body
+    );
 }
 
 /// Always move to the first listed candidate (the smallest turn): a walk that never stops.
@@ -509,12 +549,10 @@ fn flaky(first: &'static str, then: &'static str) -> impl Fn(&Value) -> String +
 
 #[test]
 fn an_unparseable_action_is_reasked_with_the_reason() {
-    let toy = Toy::new(flaky(
-        "I would go to the sofa, I think.",
-        "Thought: better.\nAction: stop",
-    ));
-    let s = toy.eval("", &["1_7_0"], "run");
-    assert_eq!(s.end_reasons.get("finished"), Some(&1));
+    let toy = Toy::new(flaky("I would go to the sofa, I think.", "Thought: better.\nAction: c"));
+    let s = toy.eval("[navgpt]\nmax_steps = 1\n", &["1_7_0"], "run");
+    assert_eq!(s.end_reasons.get("step_cap"), Some(&1));
+    assert_eq!(records(&toy.dir.path().join("run"))[0].trajectory[1].viewpoint, "c");
     assert_eq!(s.ledger.by_role["navgpt"].calls, 2);
     assert_eq!(s.ledger.by_role["navgpt"].reasks, 1);
     let reask = toy
@@ -590,7 +628,13 @@ fn structured_mode_sends_the_candidates_as_an_enum_and_reads_json() {
         .map(|v| v.as_str().unwrap().to_string())
         .collect();
     actions.sort();
-    assert_eq!(actions, ["b", "c", "stop"]);
+    assert_eq!(actions, ["b", "c"], "no stop before the first move");
+    let later = reqs.iter().filter(|r| role(&r.body) == "step").nth(1).unwrap();
+    let enum_later = &later.body["response_format"]["json_schema"]["schema"]["properties"]["action"]["enum"];
+    assert!(
+        enum_later.as_array().unwrap().iter().any(|v| v == "stop"),
+        "{enum_later}"
+    );
     assert!(text_of(&first.body, 0).contains("Reply with one JSON object"));
     let summary = reqs.iter().find(|r| role(&r.body) == "summary").unwrap();
     assert!(summary.body["response_format"]["json_schema"]["schema"]["properties"]["history"].is_object());

@@ -73,6 +73,7 @@ async fn walk(
         let current = observe::text(&obs, &candidates);
         let role = Navigator {
             candidates: candidates.iter().map(|c| c.id.clone()).collect(),
+            must_move: rec.planner_calls == 0,
             max_reasks: cfg.max_reasks,
             scratchpad_chars: cfg.scratchpad_chars,
         };

@@ -23,9 +23,12 @@
 //! not navigable from here is an error; the asker re-asks with the error (a refused
 //! viewpoint: the list of the navigable ones), at most `navgpt.max_reasks` times.
 //!
+//! The first step must move (NavGPT's prompts have the agent start by moving): `stop` there
+//! is refused while a viewpoint is navigable.
+//!
 //! Structured mode: `{"thought": "...", "action": "<id>" | "stop"}` with `action` an enum
-//! of this step's navigable viewpoint ids and `stop` ([`schema`]); the reply goes through
-//! the same checks.
+//! of this step's navigable viewpoint ids and `stop` (not at the first step) ([`schema`]); the
+//! reply goes through the same checks.
 
 use crate::agents::flexvln::ask::{variant, Question, Role};
 use crate::llm::structured::{self, ReplySchema};
@@ -72,6 +75,8 @@ pub enum ReactError {
     Contradiction { action: String, answer: String },
     #[error("viewpoint `{id}` is not navigable from here: choose one of {} by its exact ID, or stop", list(.candidates))]
     NotCandidate { id: String, candidates: Vec<String> },
+    #[error("navigation starts with a move: do not stop yet, choose one of {} by its exact ID", list(.candidates))]
+    MustMove { candidates: Vec<String> },
     #[error("the JSON reply does not follow the schema: {0}")]
     Json(String),
 }
@@ -101,6 +106,9 @@ pub struct ShownStep {
 #[derive(Debug, Clone)]
 pub struct Navigator {
     pub candidates: Vec<String>,
+    /// The first step: NavGPT's prompts make the agent start with a move, so `stop` is
+    /// refused (and left out of the schema) while a viewpoint is navigable.
+    pub must_move: bool,
     pub max_reasks: u32,
     pub scratchpad_chars: usize,
 }
@@ -152,11 +160,18 @@ impl Role for Navigator {
     }
 
     fn schema(&self) -> Option<ReplySchema> {
-        Some(schema(&self.candidates))
+        Some(schema(&self.candidates, !self.must_move))
     }
 
     fn parse(&self, reply: &str) -> Result<Reply, String> {
-        parse(reply, &self.candidates).map_err(|e| e.to_string())
+        let r = parse(reply, &self.candidates).map_err(|e| e.to_string())?;
+        if self.must_move && r.decision == Decision::Stop && !self.candidates.is_empty() {
+            return Err(ReactError::MustMove {
+                candidates: self.candidates.clone(),
+            }
+            .to_string());
+        }
+        Ok(r)
     }
 
     fn max_reasks(&self) -> u32 {
@@ -191,10 +206,13 @@ pub fn keep_tail(text: &str, max: usize) -> String {
     format!("\n(earlier steps left out)\n{rest}")
 }
 
-/// The reply schema of structured mode for a step whose navigable viewpoints are `ids`.
-pub fn schema(ids: &[String]) -> ReplySchema {
+/// The reply schema of structured mode for a step whose navigable viewpoints are `ids`
+/// (`stop` among the actions when `allow_stop`, or when nothing is navigable).
+pub fn schema(ids: &[String], allow_stop: bool) -> ReplySchema {
     let mut actions: Vec<&str> = ids.iter().map(String::as_str).collect();
-    actions.push("stop");
+    if allow_stop || ids.is_empty() {
+        actions.push("stop");
+    }
     ReplySchema::new(
         "navgpt_step",
         structured::object(&[
