@@ -759,6 +759,7 @@ fn merge_refuses_mixing_agents_and_the_report_shows_them_side_by_side() {
             runs: runs.to_vec(),
             plots: 2,
             plot_episodes: None,
+            ci: Default::default(),
         },
     )
     .unwrap();
@@ -815,6 +816,7 @@ fn a_sweep_runs_both_agents_in_one_session_and_lists_each_runs_agent() {
         limit: None,
         shard: None,
         progress: false,
+        base: None,
     };
     let (_, rows) = flexvln::run::sweep::plan(&root, &opts).unwrap();
     assert_eq!(

@@ -13,8 +13,8 @@ use std::sync::Arc;
 
 use super::config::{ExperimentConfig, InstructionSource};
 use super::dir::{
-    differences, git_revision, lock_dir, manifest_episodes, read_episode_records, read_manifest, stopped_by_fatal,
-    write_atomic, write_results,
+    differences, lock_dir, manifest_episodes, read_episode_records, read_manifest, stopped_by_fatal, write_atomic,
+    write_results,
 };
 use super::{io, EvalError};
 use crate::actors::flexvln::locator::EmbedderFactory;
@@ -312,15 +312,18 @@ pub fn prepare(
     check_limiters(&config.llm)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&opts.out, e))?;
     let lock = lock_dir(&opts.out, "run")?;
+    // Keys inside base URLs never reach the run directory.
+    let mut shown_config = config.clone();
+    shown_config.llm = config.llm.redacted();
     let mut manifest = json!({
         "config_file": opts.config.display().to_string(),
         "agent": config.agent().name(),
         "config_sha256": config.sha256(),
         "config_hash": "effective",
-        "config": config,
+        "config": shown_config,
         "prompts": prompts.hashes_where(|name| config.agent().reads_prompt(name)),
         "models": config.llm.models.iter().map(|(k, m)| (k.clone(), m.describe())).collect::<serde_json::Map<_, _>>(),
-        "git_revision": git_revision(),
+        "git_revision": crate::GIT_REVISION,
         "dataset": kind.name(),
         "split": config.run.split,
         "episodes": episodes.iter().map(|e| e.instr_id.clone()).collect::<Vec<_>>(),

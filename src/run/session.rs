@@ -113,6 +113,10 @@ impl Session {
         let out = runtime.block_on(|gateways| async move {
             let mut live = start_runs(&gateways, shared, runs, p).await?;
             drive(&gateways, &mut live, p, b, many).await;
+            // Where each adaptive in-flight limit settled (all runs share the gateway).
+            if let Some(l) = live.first() {
+                crate::actors::gateway::log_in_flight_limits(&l.front).await;
+            }
             Ok(live
                 .into_iter()
                 .map(|l| {
@@ -221,7 +225,10 @@ async fn drive(gateways: &Gateways, live: &mut [Live], plan: &SessionPlan, bar: 
         let l = &mut live[i];
         l.remaining -= 1;
         match r {
-            Some(Err(id)) => tracing::error!(episode = %id, "episode actor ended without a record"),
+            Some(Err(id)) => tracing::error!(
+                episode = %crate::redact::escape_control(&id),
+                "episode actor ended without a record"
+            ),
             Some(Ok(rec)) => record(l, rec, plan, &all_halted, &mut score, bar, gateways, many).await,
             None => {}
         }
@@ -245,7 +252,8 @@ async fn record(
     many: bool,
 ) {
     if rec.end_reason == EndReason::Fatal && !l.halted.swap(true, Ordering::SeqCst) {
-        let why = rec.error.as_deref().unwrap_or("fatal error");
+        // Provider text and ids: escaped before they reach the terminal.
+        let why = crate::redact::for_terminal(rec.error.as_deref().unwrap_or("fatal error"));
         // A halted gateway or the session's budget concern every run.
         let gateway_halted = l.front.send(Status).await.map(|s| s.halted.is_some()).unwrap_or(false);
         let over_budget = plan.max_usd.is_some_and(|m| plan.spend.total_cost() >= m);
@@ -274,7 +282,10 @@ async fn record(
         0.0
     };
     let name = if many {
-        format!("{} | ", l.run.as_ref().map(|r| r.name.as_str()).unwrap_or(""))
+        format!(
+            "{} | ",
+            crate::redact::escape_control(l.run.as_ref().map(|r| r.name.as_str()).unwrap_or(""))
+        )
     } else {
         String::new()
     };
