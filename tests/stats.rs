@@ -423,9 +423,19 @@ fn the_report_shows_intervals_under_each_run_and_a_paired_section_for_runs_shari
     let m = score(d, &sub, &[]).unwrap();
     let sr = &m["ci"]["sr"];
     let cell = format!("[{:.2}, {:.2}]", sr["lo"].as_f64().unwrap(), sr["hi"].as_f64().unwrap());
-    // R2R columns: TL, NE, SR, ...: the SR cell is the 8th.
-    let cells: Vec<&str> = ci_rows[0].trim_matches('|').split(" | ").map(str::trim).collect();
-    assert_eq!(cells[7], cell, "{}", ci_rows[0]);
+    // The SR interval sits under the header's SR column (whatever lead columns come first).
+    let split_row = |l: &str| {
+        l.trim_matches('|')
+            .split(" | ")
+            .map(str::trim)
+            .map(String::from)
+            .collect::<Vec<_>>()
+    };
+    let header = split_row(table.lines().find(|l| l.starts_with("| Run |")).unwrap());
+    let cells = split_row(ci_rows[0]);
+    assert_eq!(cells.len(), header.len(), "{}", ci_rows[0]);
+    let sr_col = header.iter().position(|h| h == "SR↑").unwrap();
+    assert_eq!(cells[sr_col], cell, "{}", ci_rows[0]);
     assert!(table.contains("↳ 95 % CI: percentile bootstrap"), "{table}");
     // The paired section: b against a (the first run given), one row per metric.
     let pairs = md

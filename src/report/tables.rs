@@ -410,7 +410,9 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
                             crate::benchmark::stats::Resampling::Scans => format!("bootstrap over {} scans", ci.clusters),
                             crate::benchmark::stats::Resampling::Episodes => format!("bootstrap over {} episodes", ci.episodes),
                         };
-                        let mut iv = vec![format!("↳ {} % CI", crate::benchmark::stats::fmt_level(ci.level)), over, String::new(), String::new(), String::new()];
+                        // Under the run's lead columns (run, agent, config, …), then one interval per metric.
+                        let mut iv = vec![format!("↳ {} % CI", crate::benchmark::stats::fmt_level(ci.level)), over];
+                        iv.resize(lead, String::new());
                         for (_, cols) in &spec {
                             iv.extend(cols.iter().map(|(k, _)| ci.get(k).map(|i| format!("[{}, {}]", fixed(i.lo, 2), fixed(i.hi, 2))).unwrap_or_else(|| "–".into())));
                         }
