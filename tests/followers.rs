@@ -738,8 +738,16 @@ fn without_the_map_a_new_guidance_resets_the_reference_servers_map_over_http() {
                 objects_at: &nothing,
             })
             .unwrap();
-        assert_eq!(remote.logits, want.logits, "{episode}");
-        assert_eq!(remote.stop, want.stop, "{episode}");
+        // Equal up to the last digit of the JSON round trip (serde_json's default parser is
+        // not correctly rounded in every case).
+        let close = |a: &[f64], b: &[f64]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-9);
+        assert!(
+            close(&remote.logits, &want.logits),
+            "{episode}: {:?} {:?}",
+            remote.logits,
+            want.logits
+        );
+        assert!(close(&[remote.stop], &[want.stop]), "{episode}");
         // A step of the same guidance sends no new instruction: the map grows again.
         rt.block_on(client.step(episode, &at(3, text, 1, keep_map, 1))).unwrap();
         let s: SessionState = serde_json::from_value(get_json(&server.url, &format!("/sessions/{id}"))).unwrap();
@@ -964,7 +972,16 @@ fn the_rows_say_whether_the_text_is_a_dataset_instruction_or_a_guidance_and_http
                 objects_at: &nothing,
             })
             .unwrap();
-        assert_eq!((&remote.logits, remote.stop), (&want.logits, want.stop), "{episode}");
+        // Equal up to the last digit of the JSON round trip.
+        let close = |a: &[f64], b: &[f64]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-9);
+        assert!(
+            close(&remote.logits, &want.logits) && close(&[remote.stop], &[want.stop]),
+            "{episode}: {:?} {} against {:?} {}",
+            remote.logits,
+            remote.stop,
+            want.logits,
+            want.stop
+        );
         stops.push(remote.stop);
         rt.block_on(client.end(episode)).unwrap();
     }
