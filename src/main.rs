@@ -45,7 +45,7 @@ enum Command {
     Baseline(BaselineArgs),
     /// Print a split's episodes as JSON lines (what the loaders built, e.g. CVDN-target)
     Episodes(EpisodesArgs),
-    /// Run a split with the FlexVLN pipeline into a run directory
+    /// Run a split with the experiment's agent (FlexVLN, or NavGPT with `agent = "navgpt"`) into a run directory
     Eval(EvalArgs),
     /// Run a grid of experiments as one session (one gateway, cache and rate limit), each in
     /// its own run directory; resumable as a whole
@@ -315,9 +315,9 @@ struct MockArgs {
     /// Reply with this content instead of echoing the last user message
     #[arg(long)]
     reply: Option<String>,
-    /// Answer the FlexVLN pipeline's prompts with rule-based replies in their formats, as JSON
-    /// when a request carries a reply schema (dry runs and benchmarks of `flexvln eval`
-    /// without a model)
+    /// Answer every agent's prompts (FlexVLN's and NavGPT's) with rule-based replies in their
+    /// formats, as JSON when a request carries a reply schema (dry runs and benchmarks of
+    /// `flexvln eval` without a model)
     #[arg(long, conflicts_with = "reply")]
     flexvln: bool,
     /// Answer this fraction (0 to 1) of requests, drawn at random, with 429 rate_limit_exceeded
@@ -836,7 +836,7 @@ fn llm_mock(args: MockArgs) -> Result<ExitCode> {
         cfg.responder = Responder::fixed(r);
     }
     if args.flexvln {
-        cfg.responder = Responder::from_fn(flexvln::agents::flexvln::scripted::reply);
+        cfg.responder = Responder::from_fn(flexvln::agents::scripted_reply);
     }
     anyhow::ensure!(
         (0.0..=1.0).contains(&args.rate_limit_fraction),

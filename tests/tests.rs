@@ -13,6 +13,7 @@ mod env;
 mod followers;
 mod llm;
 mod metrics;
+mod navgpt;
 mod official;
 mod parsers;
 mod pipeline;

@@ -25,6 +25,7 @@ use std::time::Duration;
 
 use crate::actors::supervision::{ask_actor, guarded_async, supervised_basics, InjectPanic, ModelError, Restarts};
 use crate::agents::flexvln::followers::ensemble::{Follower, FollowerInput, Proposal};
+use crate::agents::flexvln::followers::features::TextKind;
 use crate::agents::flexvln::followers::http::{HttpFollowerClient, StepAt};
 use crate::benchmark::objects::ObjectIndex;
 use crate::env::{NavGraph, NodeIx};
@@ -79,7 +80,20 @@ pub struct Follow {
     pub scan: String,
     pub current: NodeIx,
     pub heading: f64,
+    /// The text the followers get: the guidance being executed, after the earlier ones when
+    /// guidances are concatenated.
     pub guidance: String,
+    /// Byte offset in `guidance` where the guidance being executed begins.
+    pub guidance_start: usize,
+    /// A dataset instruction (follower-only runs) or the planner's guidance.
+    pub kind: TextKind,
+    /// Which guidance of the episode this is (0, 1, ...): a remote follower is told about
+    /// each new one.
+    pub guidance_index: usize,
+    /// `follower.keep_map`: when false, a remote follower forgets its map at each new
+    /// guidance (in process, `visited` already starts again at the current viewpoint).
+    pub keep_map: bool,
+    /// Moves already made for this guidance.
     pub moves: usize,
     pub visited: Vec<NodeIx>,
 }
@@ -100,6 +114,8 @@ impl Handler<Follow> for FollowerActor {
                 current: m.current,
                 heading: m.heading,
                 guidance: &m.guidance,
+                guidance_start: m.guidance_start,
+                kind: m.kind,
                 moves: m.moves,
                 visited: &m.visited,
                 objects_at: &objects_at,
@@ -179,6 +195,8 @@ impl Handler<Follow> for OnnxFollowerActor {
                 current: m.current,
                 heading: m.heading,
                 guidance: &m.guidance,
+                guidance_start: m.guidance_start,
+                kind: m.kind,
                 moves: m.moves,
                 visited: &m.visited,
                 objects_at: &nothing,
@@ -259,6 +277,10 @@ impl Handler<Follow> for HttpFollowerActor {
                 current: m.current,
                 heading: m.heading,
                 instruction: &m.guidance,
+                guidance_start: m.guidance_start,
+                kind: m.kind,
+                guidance_index: m.guidance_index,
+                keep_map: m.keep_map,
                 moves: m.moves,
             };
             client.step(&m.episode, &at).await.map_err(ModelError::Failed)

@@ -81,6 +81,17 @@ fn merge_into(root: &DataRoot, runs: &[PathBuf], first: &Path, target: &RunDir) 
     let mut selected: HashSet<String> = HashSet::new();
     for dir in runs {
         let m = Manifest::read(dir)?;
+        // Named first: a mix of agents also differs in its config hash, but that says less.
+        if m.agent != base.agent {
+            return Err(EvalError::Selection(format!(
+                "{}: not a shard of the same run as {}: it ran agent `{}`, {} ran `{}` (merge joins one agent's runs; `flexvln report` shows agents side by side)",
+                dir.display(),
+                first.display(),
+                m.agent,
+                first.display(),
+                base.agent
+            )));
+        }
         let differ = m.differences(&base, Purpose::Merge);
         if !differ.is_empty() {
             return Err(EvalError::Selection(format!(

@@ -21,7 +21,7 @@ use crate::agents::flexvln::followers::world::{FollowerWorld, RegionIndex};
 use crate::agents::flexvln::locator::Ranker;
 use crate::agents::flexvln::perception::precomputed::PrecomputedObservations;
 use crate::agents::flexvln::perception::PerceptionSource;
-use crate::agents::EpisodeRecord;
+use crate::agents::{AgentKind, EpisodeRecord};
 use crate::benchmark::objects::ObjectIndex;
 use crate::benchmark::score::ScoringContext;
 use crate::datadir::DataRoot;
@@ -411,11 +411,12 @@ pub fn prepare(
     shown_config.llm = config.llm.redacted();
     let manifest = Manifest {
         config_file: config_path.clone(),
+        agent: config.agent().name().to_string(),
         config_sha256: config.sha256(),
         config_hash: Some("effective".into()),
         // Keys inside base URLs never reach the run directory.
         config: serde_json::to_value(&shown_config).unwrap_or_default(),
-        prompts: shared.prompts.hashes(),
+        prompts: shared.prompts.hashes_where(|name| config.agent().reads_prompt(name)),
         models: config
             .llm
             .models
@@ -586,11 +587,12 @@ fn finish_prepare(
         };
     }
     // What the trained followers read: objects by heading and house regions, per viewpoint.
-    let trained = config.follower.models.iter().any(|m| match m {
-        FollowerSpec::Http(_) => false,
-        FollowerSpec::Builtin(n) => !KEYWORD.contains(&n.as_str()),
-        FollowerSpec::Onnx(_) => true,
-    });
+    let trained = config.agent() == AgentKind::Flexvln
+        && config.follower.models.iter().any(|m| match m {
+            FollowerSpec::Http(_) => false,
+            FollowerSpec::Builtin(n) => !KEYWORD.contains(&n.as_str()),
+            FollowerSpec::Onnx(_) => true,
+        });
     let follower_world = if trained {
         Some(tri!(shared.follower_world(&scoring, &objects)))
     } else {

@@ -588,7 +588,16 @@ fn config_text(sweep: &Sweep, run: &PlannedRun) -> String {
 /// model's `limiter` when it is the local default, and optional keys that are unset).
 /// `docs/configuration.md` is checked against it (tests/config_doc.rs).
 pub fn effective_experiment_toml(config: &ExperimentConfig) -> String {
-    toml::to_string(config).unwrap_or_default()
+    // The agent and NavGPT's section are left out of the experiment's hash when they are the
+    // defaults (FlexVLN experiments keep their hashes); here they are spelt out too.
+    let Ok(mut t) = toml::Table::try_from(config) else {
+        return String::new();
+    };
+    t.entry("agent").or_insert_with(|| config.agent().name().into());
+    if let Ok(n) = toml::Value::try_from(&config.navgpt) {
+        t.entry("navgpt").or_insert(n);
+    }
+    toml::to_string(&t).unwrap_or_default()
 }
 
 /// How `flexvln sweep` runs.
@@ -770,6 +779,8 @@ impl std::fmt::Display for RowStatus {
 #[derive(Debug, Clone, Serialize)]
 pub struct SummaryRow {
     pub name: String,
+    /// The agent the run's experiment names (`flexvln`, `navgpt`).
+    pub agent: String,
     pub status: RowStatus,
     pub episodes: usize,
     pub selected: usize,
@@ -805,6 +816,7 @@ pub struct SweepSummary {
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanRow {
     pub name: String,
+    pub agent: String,
     pub source: String,
     pub overrides: Vec<String>,
     pub dataset: String,
@@ -827,7 +839,7 @@ impl SweepSummary {
             })
             .collect();
         let width = self.rows.iter().map(|r| r.name.len()).max().unwrap_or(3).max(3);
-        let mut s = format!("{:<width$}  {:<8} {:>9}", "run", "status", "episodes");
+        let mut s = format!("{:<width$}  {:<7} {:<8} {:>9}", "run", "agent", "status", "episodes");
         for k in &keys {
             s.push_str(&format!(" {:>7}", k.to_uppercase()));
         }
@@ -837,8 +849,9 @@ impl SweepSummary {
         ));
         for r in &self.rows {
             s.push_str(&format!(
-                "{:<width$}  {:<8} {:>9}",
+                "{:<width$}  {:<7} {:<8} {:>9}",
                 r.name,
+                r.agent,
                 r.status,
                 format!("{}/{}", r.episodes, r.selected)
             ));
@@ -924,8 +937,8 @@ impl SweepSummary {
 pub fn plan_table(rows: &[PlanRow]) -> String {
     let width = rows.iter().map(|r| r.name.len()).max().unwrap_or(3).max(3);
     let mut s = format!(
-        "{:<width$}  {:<8} {:>9}  {:<28} overrides\n",
-        "run", "state", "episodes", "experiment"
+        "{:<width$}  {:<7} {:<8} {:>9}  {:<28} overrides\n",
+        "run", "agent", "state", "episodes", "experiment"
     );
     for r in rows {
         let progress = if r.state == RunState::New {
@@ -934,8 +947,9 @@ pub fn plan_table(rows: &[PlanRow]) -> String {
             format!("{}/{}", r.recorded, r.episodes)
         };
         s.push_str(&format!(
-            "{:<width$}  {:<8} {:>9}  {:<28} {}\n",
+            "{:<width$}  {:<7} {:<8} {:>9}  {:<28} {}\n",
             r.name,
+            r.agent,
             format!("{:?}", r.state).to_lowercase(),
             progress,
             r.source,
@@ -970,6 +984,7 @@ pub fn plan(root: &DataRoot, opts: &SweepOptions) -> Result<(Sweep, Vec<PlanRow>
         let (state, recorded, selected) = state_of(&opts.out.join(&run.name))?;
         rows.push(PlanRow {
             name: run.name.clone(),
+            agent: run.config.agent().name().to_string(),
             source: run.source.display().to_string(),
             overrides: run.overrides.iter().map(|(k, v)| format!("{k} = {v}")).collect(),
             dataset: run.config.run.dataset.kind().name().to_string(),
@@ -1146,6 +1161,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
                 };
                 SummaryRow {
                     name: r.name.clone(),
+                    agent: r.config.agent().name().to_string(),
                     status,
                     episodes: recorded,
                     selected,
@@ -1167,7 +1183,7 @@ pub fn sweep(root: &DataRoot, opts: &SweepOptions) -> Result<SweepSummary, Sweep
             Err(e) => SummaryRow {
                 status: RowStatus::Failed,
                 error: Some(e.to_string()),
-                ..skipped_row(&r.name, &rdir, recorded, selected)
+                ..skipped_row(r, &rdir, recorded, selected)
             },
         });
     }
@@ -1229,7 +1245,7 @@ fn prepare_runs(sweep: &Sweep, opts: &SweepOptions, shared: &mut SharedData) -> 
             }
         };
         if state == RunState::Done {
-            rows[i] = Some(skipped_row(&r.name, &dir, recorded, selected));
+            rows[i] = Some(skipped_row(r, &dir, recorded, selected));
             continue;
         }
         // A new run's effective experiment goes beside it: what `eval --resume` reads. It is
@@ -1359,7 +1375,7 @@ fn check_resume(sweep: &Sweep, opts: &SweepOptions, manifest: &mut SweepManifest
 }
 
 /// The row of a run this session did not execute, from its directory.
-fn skipped_row(name: &str, dir: &Path, recorded: usize, selected: usize) -> SummaryRow {
+fn skipped_row(run: &PlannedRun, dir: &Path, recorded: usize, selected: usize) -> SummaryRow {
     let metrics = std::fs::read(dir.join("metrics.json"))
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok())
@@ -1369,7 +1385,8 @@ fn skipped_row(name: &str, dir: &Path, recorded: usize, selected: usize) -> Summ
         .unwrap_or_default();
     let t = &ledger.total;
     SummaryRow {
-        name: name.to_string(),
+        name: run.name.clone(),
+        agent: run.config.agent().name().to_string(),
         status: RowStatus::Skipped,
         episodes: recorded,
         selected,

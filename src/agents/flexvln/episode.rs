@@ -14,7 +14,7 @@ use std::sync::Arc;
 use super::ask::{Asker, Role, Stop};
 use super::describe::{self, MoveText, Surroundings};
 use super::followers::arbiter::Arbiter;
-use super::followers::{decide, summed, Choice, Decision, EnsembleMode, Follow};
+use super::followers::{decide, summed, Choice, Decision, EnsembleMode, Follow, TextKind};
 use super::planner::{PlanInput, Planner, PlannerOutput};
 use super::verifier::{Verifier, VerifyInput};
 use super::Shared;
@@ -66,6 +66,21 @@ pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
         }
     }
     rec
+}
+
+/// What the followers read while they execute one guidance.
+struct Reading<'t> {
+    /// The guidance, after the earlier ones with `concat_guidances`, or the dataset
+    /// instruction when the followers run alone.
+    text: &'t str,
+    /// Byte offset in `text` where the guidance being executed begins.
+    start: usize,
+    /// The dataset's instruction (followers alone) or the planner's guidance.
+    kind: TextKind,
+    /// Which guidance of the episode this is (0, 1, ...).
+    index: usize,
+    /// `follower.keep_map`: a remote follower forgets its map at each new guidance if false.
+    keep_map: bool,
 }
 
 /// Where the agent is, and what it has done, in one episode.
@@ -176,15 +191,26 @@ impl<'a> Walk<'a> {
             // Step 4: face the chosen direction, then follow.
             guidances.push(guidance.clone());
             self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
-            let text = if cfg.follower.concat_guidances {
-                guidances.join(" ")
+            // With concatenated guidance the followers get every guidance so far and where
+            // this one begins, so that they start it at its own first clause.
+            let (text, start) = if cfg.follower.concat_guidances {
+                let text = guidances.join(" ");
+                let start = text.len() - guidance.len();
+                (text, start)
             } else {
-                guidance.clone()
+                (guidance.clone(), 0)
             };
             if !cfg.follower.keep_map {
                 self.visited = vec![self.cur];
             }
-            let capped = self.follow(rec, &mut plan, &text, &guidance, &mut moves).await?;
+            let reading = Reading {
+                text: &text,
+                start,
+                kind: TextKind::Guidance,
+                index: guidances.len() - 1,
+                keep_map: cfg.follower.keep_map,
+            };
+            let capped = self.follow(rec, &mut plan, &reading, &guidance, &mut moves).await?;
             rec.plans.push(plan);
             if capped {
                 return Ok(EndReason::StepCap);
@@ -192,21 +218,21 @@ impl<'a> Walk<'a> {
         }
     }
 
-    /// Step 4 for one guidance: at most `max_moves` moves. `text` is what the followers
+    /// Step 4 for one guidance: at most `max_moves` moves. `reading` is what the followers
     /// read (all guidances so far, with `concat_guidances`); true when the step cap ended
     /// the walk.
     async fn follow(
         &mut self,
         rec: &mut EpisodeRecord,
         plan: &mut PlanRecord,
-        text: &str,
+        reading: &Reading<'_>,
         guidance: &str,
         moves: &mut Vec<MoveText>,
     ) -> Result<bool, Stop> {
         let cfg = &self.s.settings;
         let mut done: Vec<MoveText> = Vec::new();
         for m in 0..cfg.follower.max_moves {
-            let proposals = self.propose(text, m).await?;
+            let proposals = self.propose(reading, m).await?;
             let (choice, how) = match cfg.follower.ensemble {
                 EnsembleMode::Summed => (summed(&proposals), "summed"),
                 EnsembleMode::Arbiter => match decide(&proposals) {
@@ -245,9 +271,16 @@ impl<'a> Walk<'a> {
             moves: Vec::new(),
             stopped: false,
         };
+        let reading = Reading {
+            text: &instruction,
+            start: 0,
+            kind: TextKind::Instruction,
+            index: 0,
+            keep_map: true,
+        };
         let mut end = EndReason::StepCap;
         for m in 0..self.s.settings.max_steps {
-            let Choice::Move(next) = summed(&self.propose(&instruction, m).await?) else {
+            let Choice::Move(next) = summed(&self.propose(&reading, m).await?) else {
                 plan.stopped = true;
                 end = EndReason::Finished;
                 break;
@@ -259,13 +292,17 @@ impl<'a> Walk<'a> {
     }
 
     /// Every follower's proposal for this step.
-    async fn propose(&self, guidance: &str, moves: usize) -> Result<Vec<super::followers::Proposal>, Stop> {
+    async fn propose(&self, reading: &Reading<'_>, moves: usize) -> Result<Vec<super::followers::Proposal>, Stop> {
         let step = Follow {
             episode: self.ep.instr_id.clone(),
             scan: self.ep.scan.clone(),
             current: self.cur,
             heading: self.heading,
-            guidance: guidance.to_string(),
+            guidance: reading.text.to_string(),
+            guidance_start: reading.start,
+            kind: reading.kind,
+            guidance_index: reading.index,
+            keep_map: reading.keep_map,
             moves,
             visited: self.visited.clone(),
         };

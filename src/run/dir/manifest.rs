@@ -53,6 +53,9 @@ pub struct RunPaths {
 pub struct Manifest {
     /// The experiment file, absolute.
     pub config_file: PathBuf,
+    /// The agent that ran (`flexvln` in manifests written before agents were chosen).
+    #[serde(default = "default_agent")]
+    pub agent: String,
     /// [`crate::run::ExperimentConfig::sha256`] of the effective experiment.
     pub config_sha256: String,
     /// `"effective"`: `config_sha256` hashes the effective experiment (absent in manifests
@@ -98,6 +101,10 @@ pub struct Manifest {
     pub missing_episodes: Option<Vec<String>>,
     #[serde(flatten)]
     pub other: Map<String, Value>,
+}
+
+fn default_agent() -> String {
+    "flexvln".to_string()
 }
 
 /// What a comparison of two experiments is for (what must agree differs).
@@ -249,7 +256,7 @@ mod tests {
         serde_json::from_value(json!({
             "config_file": "/x/exp.toml", "config_sha256": "h", "config_hash": "effective",
             "config": config, "prompts": {"p": "1"}, "models": {}, "dataset": "reverie",
-            "split": "val_unseen", "episodes": ["a", "b"], "agent": "flexvln",
+            "split": "val_unseen", "episodes": ["a", "b"], "agent": "navgpt", "future": 1,
         }))
         .unwrap()
     }
@@ -257,9 +264,10 @@ mod tests {
     #[test]
     fn unknown_keys_are_kept_and_differences_name_the_leaves() {
         let a = manifest(json!({"run": {"seed": 0, "stop_grace_s": 30}}));
-        assert_eq!(a.other.get("agent"), Some(&json!("flexvln")));
+        assert_eq!(a.agent, "navgpt");
+        assert_eq!(a.other.get("future"), Some(&json!(1)));
         let back: Value = serde_json::to_value(&a).unwrap();
-        assert_eq!(back["agent"], "flexvln");
+        assert_eq!((&back["agent"], &back["future"]), (&json!("navgpt"), &json!(1)));
         let mut b = manifest(json!({"run": {"seed": 1, "stop_grace_s": 5}}));
         b.config_sha256 = "other".into();
         let d = a.differences(&b, Purpose::Merge);
