@@ -218,3 +218,36 @@ fn soon_loader_reads_both_documented_schemas() {
     let err = load(d, DatasetKind::Soon, "bad2").unwrap_err();
     assert!(err.contains("bad2.jsonl") && err.contains("line 2"), "{err}");
 }
+
+#[test]
+fn an_objects_direction_is_the_centre_of_its_most_central_box() {
+    use flexvln::benchmark::objects::ObjectIndex;
+    use flexvln::env::geometry::pixel_direction;
+    use std::f64::consts::{FRAC_PI_6, PI};
+    // The centre pixel is the view's own direction; the top edge of a level view is 30° up;
+    // the right edge is half the horizontal field of view (atan(4/3 · tan 30°)) to the right.
+    let (h, e) = pixel_direction(13, 320.0, 240.0);
+    assert!((h - FRAC_PI_6).abs() < 1e-12 && e.abs() < 1e-12, "{h} {e}");
+    let (_, e) = pixel_direction(12, 320.0, 0.0);
+    assert!((e - FRAC_PI_6).abs() < 1e-12, "{e}");
+    let (h, _) = pixel_direction(12, 640.0, 240.0);
+    assert!((h - (4.0 / 3.0 * FRAC_PI_6.tan()).atan()).abs() < 1e-12, "{h}");
+    // Left of heading 0 wraps to just under 2π; a view 30° down looks down.
+    let (h, e) = pixel_direction(0, 0.0, 240.0);
+    assert!(h > 1.5 * PI && h < 2.0 * PI && e < 0.0, "{h} {e}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("BBoxes.json");
+    // The vase is seen in views 12 (at the edge) and 13 (centred): its direction is view 13's.
+    std::fs::write(
+        &p,
+        r#"{"s_v": {"5": {"name": "vase", "visible_pos": [12, 13], "bbox2d": [[600, 100, 40, 80], [300, 200, 40, 80]]},
+                  "6": {"name": "rug", "visible_pos": []}}}"#,
+    )
+    .unwrap();
+    let idx = ObjectIndex::load(&p).unwrap();
+    let (h, e) = idx.direction("s", "v", "5").unwrap();
+    assert!((h - FRAC_PI_6).abs() < 1e-12 && e.abs() < 1e-12, "{h} {e}");
+    assert_eq!(idx.direction("s", "v", "6"), None, "no box, no direction");
+    assert_eq!(idx.direction("s", "w", "5"), None);
+}

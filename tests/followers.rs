@@ -528,3 +528,211 @@ fn a_follower_server_that_breaks_the_protocol_fails_the_episode_with_the_reason(
         "{errors:?}"
     );
 }
+
+#[ignore = "needs the shared data, ONNX Runtime and MiniLM: run scripts/test.sh"]
+#[test]
+fn the_oracle_planner_walks_the_trained_followers_along_the_ground_truth_without_an_llm() {
+    use flexvln::agents::flexvln::planner::check_action_space;
+    use flexvln::agents::EndReason;
+    use flexvln::benchmark::score::ScoringContext;
+    use flexvln::benchmark::DatasetKind;
+
+    let data = shared_data();
+    ort_ready();
+    let tmp = tempfile::tempdir().unwrap();
+    let data_arg = data.to_string_lossy().to_string();
+    let cfg = format!("{}/configs/oracle_reverie_val_unseen.toml", env!("CARGO_MANIFEST_DIR"));
+    let out = tmp.path().join("oracle");
+    let o = flexvln(&[
+        "--data-dir",
+        &data_arg,
+        "eval",
+        "--config",
+        &cfg,
+        "--limit",
+        "24",
+        "--out",
+        &out.to_string_lossy(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let metrics: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert!(
+        metrics["planner_source"]
+            .as_str()
+            .is_some_and(|s| s.contains("oracle planner")),
+        "the ceiling is labelled: {metrics}"
+    );
+    for k in ["sr", "osr", "spl", "rgs", "rgspl"] {
+        assert!(metrics[k].is_number(), "no {k} in {metrics}");
+    }
+    let ctx = ScoringContext::load(&DataRoot::at(&data), DatasetKind::Reverie, "val_unseen").unwrap();
+    let recs = records(&out);
+    assert_eq!(recs.len(), 24);
+    let mut finished = 0;
+    for r in &recs {
+        assert!(r.error.is_none(), "{}: {:?}", r.instr_id, r.error);
+        assert_eq!(r.llm_calls, 0, "no LLM at all");
+        assert!((1..=10).contains(&r.planner_calls), "{}", r.planner_calls);
+        let ep = ctx.episodes.iter().find(|e| e.instr_id == r.instr_id).unwrap();
+        let goals = ep.goal_viewpoints();
+        let last = r.trajectory.last().map(|s| s.viewpoint.as_str()).unwrap_or(&ep.start);
+        match r.end_reason {
+            // The oracle says Finished! only at a goal viewpoint.
+            EndReason::Finished => {
+                finished += 1;
+                assert!(goals.contains(&last), "{}: finished at {last}, not a goal", r.instr_id);
+                assert_eq!(r.plans.len() as u32, r.planner_calls - 1, "the last call is Finished!");
+            }
+            EndReason::PlannerBudget => assert_eq!(r.planner_calls, 10),
+            other => assert_eq!(other, EndReason::StepCap, "{}", r.instr_id),
+        }
+        // The first guidance starts where the ground-truth path does, and every guidance is
+        // in the action space, its moves decided by the summed logits.
+        let first = &r.plans[0];
+        assert!(first.thought.starts_with("oracle: the next "), "{}", first.thought);
+        for p in &r.plans {
+            check_action_space(&p.guidance).unwrap_or_else(|e| panic!("{}: {e}", p.guidance));
+            assert!(p.feasible.is_none(), "nothing is verified");
+            assert!(p.moves.iter().all(|m| m.decided_by == "summed"));
+        }
+        assert_eq!(
+            r.target_phrase.as_deref(),
+            Some(ep.instruction.as_str()),
+            "ranked against the instruction"
+        );
+        assert!(r.pred_obj_id.is_some());
+    }
+    assert!(finished > 0, "some walks reach the goal");
+    assert!(
+        !out.join("ledger.jsonl").is_file()
+            || std::fs::read_to_string(out.join("ledger.jsonl"))
+                .unwrap()
+                .trim()
+                .is_empty()
+    );
+    // The report names the ceiling.
+    let page = tmp.path().join("report/report.html");
+    let o = flexvln(&[
+        "--data-dir",
+        &data_arg,
+        "report",
+        &out.to_string_lossy(),
+        "--out",
+        &page.to_string_lossy(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(page.with_extension("md")).unwrap();
+    assert!(md.contains("oracle planner, no LLM‡"), "{md}");
+    assert!(
+        md.contains("‡ oracle planner: each guidance written from the ground-truth path"),
+        "{md}"
+    );
+}
+
+#[test]
+fn the_oracle_planner_refuses_a_verifier_and_the_follower_mode_naming_the_field() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = std::fs::read_to_string(format!(
+        "{}/configs/oracle_reverie_val_unseen.toml",
+        env!("CARGO_MANIFEST_DIR")
+    ))
+    .unwrap();
+    let cases = [
+        (
+            base.replace("enabled = false", "enabled = true"),
+            "verifier.enabled",
+            "feasible by construction",
+        ),
+        (
+            base.replace("max_steps = 50", "max_steps = 50\nmode = \"follower\""),
+            "planner.source",
+            "follower-only run",
+        ),
+    ];
+    for (i, (text, field, why)) in cases.iter().enumerate() {
+        let p = tmp.path().join(format!("bad{i}.toml"));
+        std::fs::write(&p, text).unwrap();
+        let e = flexvln::run::ExperimentConfig::load(&p).unwrap_err().to_string();
+        assert!(e.contains(field) && e.contains(why), "{e}");
+    }
+    flexvln::run::ExperimentConfig::load(Path::new(&format!(
+        "{}/configs/oracle_reverie_val_unseen.toml",
+        env!("CARGO_MANIFEST_DIR")
+    )))
+    .unwrap();
+}
+
+/// SOON grounding (Table II's RGS/RGSPL): on a SOON file in the documented schema that the
+/// test writes (SOON annotations are not public), over a toy scan with REVERIE-style boxes,
+/// the located object's box gives the predicted heading and elevation.
+#[ignore = "needs ONNX Runtime and MiniLM: run scripts/test.sh"]
+#[test]
+fn soon_episodes_predict_the_target_direction_from_the_located_objects_box() {
+    ort_ready();
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path();
+    crate::support::toy_scan(d);
+    std::fs::create_dir_all(d.join("reverie")).unwrap();
+    // At d: a vase straight ahead in view 13 (heading 30°, level), a sofa in view 20.
+    // Nothing is annotated at a.
+    std::fs::write(
+        d.join("reverie/BBoxes.json"),
+        r#"{"toy_d": {"5": {"name": "vase", "visible_pos": [12, 13], "bbox2d": [[600, 100, 40, 80], [300, 200, 40, 80]]},
+                      "6": {"name": "sofa", "visible_pos": [20], "bbox2d": [[0, 0, 300, 200]]}}}"#,
+    )
+    .unwrap();
+    let target = |h: f64| {
+        format!(
+            r#"{{"center": {{"heading": {h}, "elevation": 0.0}}, "left_top": {{"heading": {}, "elevation": 0.05}}, "right_top": {{"heading": {}, "elevation": 0.05}}, "right_bottom": {{"heading": {}, "elevation": -0.05}}, "left_bottom": {{"heading": {}, "elevation": -0.05}}}}"#,
+            h - 0.05,
+            h + 0.05,
+            h + 0.05,
+            h - 0.05
+        )
+    };
+    let vase = std::f64::consts::FRAC_PI_6;
+    std::fs::create_dir_all(d.join("soon")).unwrap();
+    std::fs::write(
+        d.join("soon/val_unseen.jsonl"),
+        format!(
+            "{{\"path_id\": 1, \"scan\": \"toy\", \"path\": [\"d\"], \"heading\": 2.0, \"instructions\": [\"find the vase\"], \"bboxes\": [{{\"image_id\": \"d\", \"obj_name\": \"vase\", \"target\": {}}}]}}\n\
+             {{\"path_id\": 2, \"scan\": \"toy\", \"path\": [\"a\"], \"heading\": 1.0, \"instructions\": [\"find the lamp\"], \"bboxes\": [{{\"image_id\": \"a\", \"target\": {}}}]}}\n",
+            target(vase),
+            target(1.0)
+        ),
+    )
+    .unwrap();
+    let cfg = d.join("soon.toml");
+    std::fs::write(
+        &cfg,
+        "[run]\ndataset = \"soon\"\nsplit = \"val_unseen\"\nconcurrency = 2\n[planner]\nsource = \"oracle\"\n[verifier]\nenabled = false\n\
+         [follower]\nmodels = [\"builtin:keyword-direction\"]\nensemble = \"summed\"\n[locator]\nranker = \"minilm\"\n",
+    )
+    .unwrap();
+    let out = d.join("run");
+    let o = flexvln(&[
+        "--data-dir",
+        &d.to_string_lossy(),
+        "eval",
+        "--config",
+        &cfg.to_string_lossy(),
+        "--out",
+        &out.to_string_lossy(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let recs = records(&out);
+    let by = |id: &str| recs.iter().find(|r| r.instr_id == id).unwrap();
+    // At d the vase (most like "find the vase") is located: its box centre, view 13's direction.
+    let r = by("1_0");
+    let (h, e) = (r.obj_heading.unwrap(), r.obj_elevation.unwrap());
+    assert!((h - vase).abs() < 1e-9 && e.abs() < 1e-9, "{h} {e}");
+    // At a nothing is annotated: the direction the agent faces, level.
+    let r = by("2_0");
+    assert_eq!((r.obj_heading, r.obj_elevation), (Some(1.0), Some(0.0)));
+    let sub: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("submission.json")).unwrap()).unwrap();
+    let first = sub.as_array().unwrap().iter().find(|e| e["instr_id"] == "1_0").unwrap();
+    assert!((first["trajectory"]["obj_heading"][0].as_f64().unwrap() - vase).abs() < 1e-9);
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!((m["sr"].as_f64(), m["rgs"].as_f64()), (Some(100.0), Some(100.0)), "{m}");
+    assert!(m["rgspl"].is_number(), "{m}");
+}

@@ -85,6 +85,11 @@ pub struct EpisodeRecord {
     pub error: Option<String>,
     pub target_phrase: Option<String>,
     pub pred_obj_id: Option<String>,
+    /// SOON: the predicted direction of the target (radians), from the located object's box.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obj_heading: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obj_elevation: Option<f64>,
     /// This episode's LLM calls, paid tokens and cost (from the ledger).
     #[serde(default)]
     pub llm_calls: u64,
@@ -116,6 +121,8 @@ impl EpisodeRecord {
             error: None,
             target_phrase: None,
             pred_obj_id: None,
+            obj_heading: None,
+            obj_elevation: None,
             llm_calls: 0,
             tokens: 0,
             cost_usd: 0.0,
@@ -127,6 +134,8 @@ impl EpisodeRecord {
     pub fn entry(&self) -> Entry {
         let mut e = Entry::new(self.instr_id.clone(), self.trajectory.clone());
         e.pred_obj_id.clone_from(&self.pred_obj_id);
+        e.obj_heading = self.obj_heading;
+        e.obj_elevation = self.obj_elevation;
         e
     }
 }

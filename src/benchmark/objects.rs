@@ -25,6 +25,9 @@ pub struct ObjectAnnotation {
 struct RawObject {
     name: String,
     visible_pos: Vec<i64>,
+    /// `[x, y, w, h]` in each view of `visible_pos`, in its order.
+    #[serde(default)]
+    bbox2d: Vec<Vec<f64>>,
 }
 
 /// Objects by viewpoint and viewpoints by object, for every scan.
@@ -33,6 +36,9 @@ pub struct ObjectIndex {
     by_viewpoint: HashMap<String, Vec<ObjectAnnotation>>,
     /// `"<scan>_<objId>"` → viewpoints where it is visible (file order).
     viewpoints_of: HashMap<String, Vec<String>>,
+    /// `("<scan>_<viewpoint>", objId)` → the direction of its box's centre there
+    /// ([`ObjectIndex::direction`]).
+    directions: HashMap<(String, String), (f64, f64)>,
 }
 
 impl ObjectIndex {
@@ -73,6 +79,9 @@ impl ObjectIndex {
                         .entry(format!("{scan}_{obj_id}"))
                         .or_default()
                         .push(vp.clone());
+                }
+                if let Some(d) = box_direction(&visible_pos, &o.bbox2d) {
+                    index.directions.insert((key.clone(), obj_id.clone()), d);
                 }
                 list.push(ObjectAnnotation {
                     obj_id,
@@ -120,6 +129,15 @@ impl ObjectIndex {
             .unwrap_or(&[])
     }
 
+    /// The direction (heading in `[0, 2π)`, elevation; radians) of `obj_id` seen from
+    /// `viewpoint`: the centre of its `bbox2d` box in the view where that centre lies nearest
+    /// the image's centre (ties: the first in the file). `None` without boxes.
+    pub fn direction(&self, scan: &str, viewpoint: &str, obj_id: &str) -> Option<(f64, f64)> {
+        self.directions
+            .get(&(format!("{scan}_{viewpoint}"), obj_id.to_string()))
+            .copied()
+    }
+
     /// Number of annotated viewpoints.
     pub fn len(&self) -> usize {
         self.by_viewpoint.len()
@@ -128,6 +146,21 @@ impl ObjectIndex {
     pub fn is_empty(&self) -> bool {
         self.by_viewpoint.is_empty()
     }
+}
+
+/// The direction of an object's box centre, from the view that shows it most centrally.
+fn box_direction(views: &[u8], boxes: &[Vec<f64>]) -> Option<(f64, f64)> {
+    use crate::env::geometry::{pixel_direction, VIEW_HEIGHT_PX, VIEW_WIDTH_PX};
+    let mut best: Option<(f64, u8, f64, f64)> = None;
+    for (&ix, b) in views.iter().zip(boxes) {
+        let [x, y, w, h] = b[..] else { continue };
+        let (cx, cy) = (x + w / 2.0, y + h / 2.0);
+        let off = (cx - VIEW_WIDTH_PX / 2.0).hypot(cy - VIEW_HEIGHT_PX / 2.0);
+        if best.is_none_or(|(o, ..)| off < o) {
+            best = Some((off, ix, cx, cy));
+        }
+    }
+    best.map(|(_, ix, cx, cy)| pixel_direction(ix, cx, cy))
 }
 
 /// Deserialise JSON objects as ordered `(key, value)` lists without an extra crate.

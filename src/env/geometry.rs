@@ -81,6 +81,25 @@ pub fn view_elevation(ix: u8) -> f64 {
     (f64::from(ix / 12) - 1.0) * PI / 6.0
 }
 
+/// REVERIE's discrete views (`BBoxes.json`'s `bbox2d`): 640 × 480 pixels, vertical field
+/// of view 60°, as rendered by the Matterport3D simulator.
+pub const VIEW_WIDTH_PX: f64 = 640.0;
+pub const VIEW_HEIGHT_PX: f64 = 480.0;
+pub const VIEW_VFOV_DEG: f64 = 60.0;
+
+/// The direction (heading, elevation; radians, heading in `[0, 2π)`) of pixel `(x, y)` of
+/// discrete view `ix` (pinhole camera, [`VIEW_WIDTH_PX`] × [`VIEW_HEIGHT_PX`],
+/// [`VIEW_VFOV_DEG`]; `y` grows downwards).
+pub fn pixel_direction(ix: u8, x: f64, y: f64) -> (f64, f64) {
+    let f = (VIEW_HEIGHT_PX / 2.0) / (VIEW_VFOV_DEG.to_radians() / 2.0).tan();
+    let (h, e) = (view_heading(ix), view_elevation(ix));
+    let forward = direction(h, e);
+    let right = Vector3::new(h.cos(), -h.sin(), 0.0);
+    let up = right.cross(&forward);
+    let ray = forward + right * ((x - VIEW_WIDTH_PX / 2.0) / f) + up * ((VIEW_HEIGHT_PX / 2.0 - y) / f);
+    (wrap_tau(heading_of(&ray)), elevation_of(&ray))
+}
+
 /// The four 90° sectors around the agent used by the paper's perception text.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
 #[serde(rename_all = "lowercase")]

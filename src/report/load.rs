@@ -39,6 +39,8 @@ pub struct RunManifest {
     pub git_revision: Option<String>,
     /// `config.perception.source`: `annotations`, `precomputed` or `vlm`.
     pub perception_source: String,
+    /// `config.planner.source` (`llm` for manifests written before the key existed).
+    pub planner_source: String,
     /// Role → (model key, provider model name), from `config.llm.roles` and `models`.
     pub roles: BTreeMap<String, (String, String)>,
     /// `(index, count)` of a shard.
@@ -128,6 +130,12 @@ impl RunManifest {
             .and_then(Value::as_str)
             .map(str::to_string)
             .ok_or_else(|| field_error(path, "config.perception.source", "a string"))?;
+        let planner_source = config
+            .get("planner")
+            .and_then(|p| p.get("source"))
+            .and_then(Value::as_str)
+            .unwrap_or("llm")
+            .to_string();
         let provider = |key: &str| {
             m.get("models")
                 .and_then(|ms| ms.get(key))
@@ -165,6 +173,7 @@ impl RunManifest {
                 .unwrap_or(0),
             git_revision: m.get("git_revision").and_then(Value::as_str).map(str::to_string),
             perception_source,
+            planner_source,
             roles,
             shard,
             merged_from: m

@@ -309,6 +309,12 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         .collect();
     let mut notes = f.notes.clone();
     let metrics_path = f.dir.join("metrics.json");
+    let planner_note = match &f.metrics {
+        Some(m) => m.get("planner_source").and_then(|v| v.as_str()).map(str::to_string),
+        // The rule eval and merge apply when they write metrics.json.
+        None => (f.manifest.planner_source == "oracle")
+            .then(|| crate::agents::flexvln::planner::oracle::ORACLE_PLANNER_NOTE.to_string()),
+    };
     let (metrics, oracle_note, reconstructed) = match &f.metrics {
         Some(m) => {
             let mut values = BTreeMap::new();
@@ -387,6 +393,7 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         llm: llm_label(&f.manifest.roles),
         perception: f.manifest.perception_source.clone(),
         oracle_note,
+        planner_note,
         dataset: kind,
         split: f.manifest.split.clone(),
         reconstructed,

@@ -237,6 +237,8 @@ pub struct RunSummary {
     pub perception: String,
     /// What `metrics.json` says about the objects perception used (the oracle note).
     pub oracle_note: Option<String>,
+    /// What `metrics.json` says when the oracle planner wrote the guidance (`planner_source`).
+    pub planner_note: Option<String>,
     pub dataset: DatasetKind,
     pub split: String,
     /// CVDN-target, rebuilt by flexvln.
@@ -352,6 +354,7 @@ fn episodes_cell(r: &RunSummary) -> String {
 }
 
 const ORACLE_MARK: &str = "†";
+const PLANNER_MARK: &str = "‡";
 
 /// One metric table per (dataset, split), in the order the runs first name them.
 pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
@@ -379,6 +382,7 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             }
             let mut notes = Vec::new();
             let mut oracle_notes: BTreeSet<&str> = BTreeSet::new();
+            let mut planner_notes: BTreeSet<&str> = BTreeSet::new();
             let mut ci_notes: Vec<String> = Vec::new();
             let mut ci_level = None;
             let rows = group
@@ -391,7 +395,17 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
                         }
                         None => r.perception.clone(),
                     };
-                    let mut row = vec![r.name.clone(), r.config.clone(), r.llm.clone(), perception, episodes_cell(r)];
+                    let llm = match &r.planner_note {
+                        Some(n) => {
+                            planner_notes.insert(n);
+                            match r.llm.as_str() {
+                                "–" => format!("oracle planner, no LLM{PLANNER_MARK}"),
+                                llm => format!("oracle planner{PLANNER_MARK}; {llm}"),
+                            }
+                        }
+                        None => r.llm.clone(),
+                    };
+                    let mut row = vec![r.name.clone(), r.config.clone(), llm, perception, episodes_cell(r)];
                     for (_, cols) in &spec {
                         row.extend(cols.iter().map(|(k, _)| r.metrics.get(*k).map(|v| fixed(*v, 2)).unwrap_or_else(|| "–".into())));
                     }
@@ -422,6 +436,9 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             notes.extend(ci_notes);
             for n in oracle_notes {
                 notes.push(format!("{ORACLE_MARK} Objects from {n}: not comparable with the paper's detector-based results."));
+            }
+            for n in planner_notes {
+                notes.push(format!("{PLANNER_MARK} {n}."));
             }
             if group.iter().any(|r| r.status == RunStatus::Partial) {
                 notes.push("partial: the run has no metrics.json of its own yet (in progress or interrupted); its metrics are recomputed from the episodes recorded so far, per episode.".into());
@@ -741,6 +758,7 @@ mod tests {
             llm: "gpt-4o-mini".into(),
             perception: "annotations".into(),
             oracle_note: None,
+            planner_note: None,
             dataset: kind,
             split: "val_unseen".into(),
             reconstructed: false,

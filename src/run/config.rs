@@ -38,7 +38,7 @@ use std::path::{Path, PathBuf};
 use crate::agents::flexvln::followers::{EnsembleMode, FollowerConfig};
 use crate::agents::flexvln::locator::LocatorConfig;
 use crate::agents::flexvln::perception::{PerceptionConfig, PerceptionSource};
-use crate::agents::flexvln::planner::PlannerConfig;
+use crate::agents::flexvln::planner::{PlannerConfig, PlannerSource};
 use crate::agents::flexvln::verifier::VerifierConfig;
 use crate::benchmark::DatasetKind;
 use crate::llm::config::{ConfigError, LlmConfig};
@@ -264,6 +264,20 @@ impl ExperimentConfig {
                     .into(),
             ));
         }
+        if self.planner.source == PlannerSource::Oracle {
+            if self.run.mode == RunMode::Follower {
+                return Err(bad(
+                    "planner.source",
+                    "\"llm\" in a follower-only run (run.mode = \"follower\" has no planner; the oracle planner runs in the default mode)".into(),
+                ));
+            }
+            if self.verifier.enabled {
+                return Err(bad(
+                    "verifier.enabled",
+                    "false with planner.source = \"oracle\" (the oracle's guidance is feasible by construction: nothing to verify)".into(),
+                ));
+            }
+        }
         if self.run.instructions == InstructionSource::Fine && self.run.dataset != DatasetName::Reverie {
             return Err(bad(
                 "run.instructions",
@@ -275,8 +289,9 @@ impl ExperimentConfig {
 
     /// The roles this experiment calls an LLM for.
     pub fn roles_needed(&self) -> Vec<&'static str> {
-        let reverie = self.run.dataset == DatasetName::Reverie;
-        self.flexvln().roles_needed(reverie)
+        // The datasets whose episodes end with the Object Locator.
+        let grounded = matches!(self.run.dataset, DatasetName::Reverie | DatasetName::Soon);
+        self.flexvln().roles_needed(grounded)
     }
 
     /// Check that every needed role resolves to a model key (`[llm.roles]` or a model of

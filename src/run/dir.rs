@@ -100,12 +100,13 @@ pub fn parse_episode_records(path: &Path, text: &str) -> Result<ParsedRecords, E
 }
 
 /// Put `records` in split order and write `submission.json` and `metrics.json` (the
-/// scorer's own output, over all the records) into `out`; returns the metrics. Used by
-/// `eval` and `merge` alike.
+/// scorer's own output, over all the records, with the [`labels`] of the run's effective
+/// `config` as the manifest holds it) into `out`; returns the metrics. Used by `eval` and
+/// `merge` alike.
 pub(crate) fn write_results(
     scoring: &ScoringContext,
     records: &mut [EpisodeRecord],
-    oracle: bool,
+    config: &serde_json::Value,
     out: &Path,
 ) -> Result<serde_json::Value, EvalError> {
     let order: HashMap<&str, usize> = scoring
@@ -126,9 +127,9 @@ pub(crate) fn write_results(
         allow_missing: entries.len() < scoring.episodes.len(),
     };
     let mut metrics = score_entries(scoring, &entries, opts, "submission.json")?.to_json();
-    // Results made with ground-truth annotations must say so.
-    if oracle {
-        metrics["perception_objects"] = ORACLE_NOTE.into();
+    // Results made with ground truth or with stand-ins must say so.
+    for (k, v) in labels(config) {
+        metrics[k] = v.into();
     }
     write_atomic(
         &out.join("metrics.json"),
@@ -148,6 +149,27 @@ pub fn submission_entries(records: &[EpisodeRecord]) -> Vec<crate::benchmark::su
         }
     }
     entries
+}
+
+/// The labels `metrics.json` carries for a run's effective configuration (the manifest's
+/// `config`): what its results are made of where that is not the paper's method.
+///
+/// - `perception_objects`: every source but `precomputed` reads REVERIE's ground-truth
+///   objects ([`ORACLE_NOTE`]).
+/// - `planner_source`: the oracle planner wrote the guidance
+///   ([`crate::agents::flexvln::planner::oracle::ORACLE_PLANNER_NOTE`]).
+pub fn labels(config: &serde_json::Value) -> Vec<(&'static str, &'static str)> {
+    let mut out = Vec::new();
+    if config["perception"]["source"] != "precomputed" {
+        out.push(("perception_objects", ORACLE_NOTE));
+    }
+    if config["planner"]["source"] == "oracle" {
+        out.push((
+            "planner_source",
+            crate::agents::flexvln::planner::oracle::ORACLE_PLANNER_NOTE,
+        ));
+    }
+    out
 }
 
 /// What `metrics.json` says when perception used ground-truth annotations.

@@ -110,12 +110,7 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
         path: out.to_path_buf(),
         message: e.to_string(),
     })?;
-    let metrics = write_results(
-        &scoring,
-        &mut records,
-        base["config"]["perception"]["source"] != "precomputed",
-        out,
-    )?;
+    let metrics = write_results(&scoring, &mut records, &base["config"], out)?;
     let lines = |it: &mut dyn Iterator<Item = String>| it.map(|l| l + "\n").collect::<String>();
     write_atomic(
         &out.join("episodes.jsonl"),

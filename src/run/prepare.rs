@@ -294,7 +294,9 @@ pub fn prepare(
     let objects = shared.objects(&scoring)?;
     let (mut episodes, selection_sha256) = select_episodes(&config, &scoring, opts)?;
     let embedder = match (config.locator.ranker, kind) {
-        (Ranker::Minilm, crate::benchmark::DatasetKind::Reverie) => Some(shared.embedder()?),
+        (Ranker::Minilm, crate::benchmark::DatasetKind::Reverie | crate::benchmark::DatasetKind::Soon) => {
+            Some(shared.embedder()?)
+        }
         _ => None,
     };
     let precomputed = match (&config.perception.source, &config.perception.file) {
@@ -501,8 +503,8 @@ impl PreparedRun {
         // Submission in split order, metrics by the scorer.
         let mut sorted = self.previous;
         sorted.extend(records);
-        let oracle = self.config.perception.source != PerceptionSource::Precomputed;
-        let metrics = write_results(&self.scoring, &mut sorted, oracle, &self.out)?;
+        let config = serde_json::to_value(&self.config).unwrap_or_default();
+        let metrics = write_results(&self.scoring, &mut sorted, &config, &self.out)?;
         let mut end_reasons = std::collections::BTreeMap::new();
         for r in &sorted {
             *end_reasons.entry(r.end_reason.as_str().to_string()).or_insert(0) += 1;

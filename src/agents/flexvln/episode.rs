@@ -15,7 +15,8 @@ use super::ask::{Asker, Role, Stop};
 use super::describe::{self, MoveText, Surroundings};
 use super::followers::arbiter::Arbiter;
 use super::followers::{decide, summed, Choice, Decision, EnsembleMode, Follow};
-use super::planner::{PlanInput, Planner, PlannerOutput};
+use super::planner::oracle::{self, OraclePlan};
+use super::planner::{PlanInput, Planner, PlannerOutput, PlannerSource};
 use super::verifier::{Verifier, VerifyInput};
 use super::Shared;
 use crate::agents::baseline::episode_rng;
@@ -34,9 +35,10 @@ pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
         return rec;
     };
     let mut walk = Walk::new(&shared, &ep, &graph);
-    let walked = match shared.settings.followers_only {
-        false => walk.flexvln(&mut rec).await,
-        true => walk.followers_alone(&mut rec).await,
+    let walked = match (shared.settings.followers_only, shared.settings.planner.source) {
+        (true, _) => walk.followers_alone(&mut rec).await,
+        (false, PlannerSource::Llm) => walk.flexvln(&mut rec).await,
+        (false, PlannerSource::Oracle) => walk.oracle(&mut rec).await,
     };
     let outcome = match walked {
         // Step 5.
@@ -49,7 +51,7 @@ pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
                     &shared.objects,
                     &ep,
                     &mut rec,
-                    shared.settings.followers_only,
+                    shared.settings.locator_without_llm(),
                 )
                 .await
         }
@@ -65,7 +67,10 @@ pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
         };
         rec.error = Some(e.to_string());
         // The walk so far is still a trajectory; a locator failure keeps the navigation.
-        if shared.locator.applies(&ep) && rec.pred_obj_id.is_none() {
+        if shared.locator.applies(&ep)
+            && ep.dataset == crate::benchmark::DatasetKind::Reverie
+            && rec.pred_obj_id.is_none()
+        {
             rec.pred_obj_id = Some("-1".into());
         }
     }
@@ -178,6 +183,60 @@ impl<'a> Walk<'a> {
                 }
             }
             // Step 4: face the chosen direction, then follow.
+            guidances.push(guidance.clone());
+            self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
+            let text = if cfg.follower.concat_guidances {
+                guidances.join(" ")
+            } else {
+                guidance.clone()
+            };
+            if !cfg.follower.keep_map {
+                self.visited = vec![self.cur];
+            }
+            let capped = self.follow(rec, &mut plan, &text, &guidance, &mut moves).await?;
+            rec.plans.push(plan);
+            if capped {
+                return Ok(EndReason::StepCap);
+            }
+        }
+    }
+
+    /// The oracle planner's walk (`planner.source = "oracle"`): Steps 2 and 4 with the
+    /// guidance written from the ground truth ([`oracle::plan`]); no perception and no
+    /// verification (the guidance is feasible by construction), the same budgets, the same
+    /// Step 4 as FlexVLN's.
+    async fn oracle(&mut self, rec: &mut EpisodeRecord) -> Result<EndReason, Stop> {
+        let cfg = &self.s.settings;
+        self.start()?;
+        let mut moves: Vec<MoveText> = Vec::new();
+        let mut guidances: Vec<String> = Vec::new();
+        loop {
+            if rec.planner_calls >= cfg.planner.max_calls {
+                return Ok(EndReason::PlannerBudget);
+            }
+            rec.planner_calls += 1;
+            let (graph, ep, cur, heading) = (self.graph, self.ep, self.cur, self.heading);
+            let planned = oracle::plan(graph, ep, cur, heading, cfg.follower.max_moves, |from, to, h| {
+                self.describe(from, to, h)
+            })
+            .map_err(|e| Stop::Other(e.to_string()))?;
+            let (direction, guidance, route) = match planned {
+                OraclePlan::Finished => return Ok(EndReason::Finished),
+                OraclePlan::Step {
+                    direction,
+                    guidance,
+                    route,
+                } => (direction, guidance, route),
+            };
+            let mut plan = PlanRecord {
+                thought: format!("oracle: the next {} moves of the route to the goal", route.len() - 1),
+                direction: direction.name().into(),
+                guidance: guidance.clone(),
+                feasible: None,
+                verdict_reason: None,
+                moves: Vec::new(),
+                stopped: false,
+            };
             guidances.push(guidance.clone());
             self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
             let text = if cfg.follower.concat_guidances {

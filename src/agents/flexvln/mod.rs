@@ -70,10 +70,19 @@ pub struct Settings {
 }
 
 impl Settings {
-    /// The roles this agent calls an LLM for (`reverie`: the episodes have a target object).
-    pub fn roles_needed(&self, reverie: bool) -> Vec<&'static str> {
+    /// The roles this agent calls an LLM for (`grounded`: the episodes end with the Object
+    /// Locator: REVERIE, SOON).
+    pub fn roles_needed(&self, grounded: bool) -> Vec<&'static str> {
         if self.followers_only {
             return Vec::new();
+        }
+        if self.planner.source == planner::PlannerSource::Oracle {
+            // No planner, verifier, perception or target-phrase LLM: only an LLM arbiter
+            // when the ensemble asks one.
+            return match self.follower.ensemble {
+                EnsembleMode::Arbiter => vec!["arbiter"],
+                EnsembleMode::Summed => Vec::new(),
+            };
         }
         let mut r = vec!["planner"];
         if self.verifier.enabled {
@@ -88,10 +97,18 @@ impl Settings {
         {
             r.push("perception");
         }
-        if self.locator.ranker != Ranker::None && reverie {
+        if self.locator.ranker != Ranker::None && grounded {
             r.push("locator");
         }
         r
+    }
+}
+
+impl Settings {
+    /// Whether the locator ranks against the whole instruction (no LLM extracts the target):
+    /// the followers alone, and the oracle planner (whose runs call no LLM but an arbiter).
+    pub fn locator_without_llm(&self) -> bool {
+        self.followers_only || self.planner.source == planner::PlannerSource::Oracle
     }
 }
 

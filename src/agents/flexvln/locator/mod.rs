@@ -73,26 +73,28 @@ impl Locator {
         self.actor.as_ref()
     }
 
-    /// Whether episodes like `ep` end with Step 5 (REVERIE, with a ranker).
+    /// Whether episodes like `ep` end with Step 5 (REVERIE and SOON, with a ranker).
     pub fn applies(&self, ep: &Episode) -> bool {
-        ep.dataset == DatasetKind::Reverie && self.config.ranker != Ranker::None
+        matches!(ep.dataset, DatasetKind::Reverie | DatasetKind::Soon) && self.config.ranker != Ranker::None
     }
 
     /// Step 5: the target phrase, then the most similar object annotated where the
-    /// trajectory ends (`-1` where none is). `followers_only`: no LLM, so the whole
-    /// instruction is ranked against.
+    /// trajectory ends. REVERIE: its id (`-1` where none is). SOON: its direction, the
+    /// centre of its box there ([`ObjectIndex::direction`]); where no object is annotated
+    /// (or it has no box), the direction the agent faces at the end, level. `no_llm`: the
+    /// whole instruction is ranked against (the followers alone, the oracle planner).
     pub async fn locate(
         &self,
         ask: &Asker,
         objects: &ObjectIndex,
         ep: &Episode,
         rec: &mut EpisodeRecord,
-        followers_only: bool,
+        no_llm: bool,
     ) -> Result<(), Stop> {
         if !self.applies(ep) {
             return Ok(());
         }
-        let target = if followers_only {
+        let target = if no_llm {
             ep.instruction.clone()
         } else {
             let role = TargetPhrase {
@@ -100,14 +102,14 @@ impl Locator {
             };
             ask.ask(&role, &ep.instruction).await?
         };
-        let last = rec
+        let (last, facing) = rec
             .trajectory
             .last()
-            .map(|s| s.viewpoint.clone())
-            .unwrap_or_else(|| ep.start.clone());
+            .map(|s| (s.viewpoint.clone(), s.heading))
+            .unwrap_or_else(|| (ep.start.clone(), ep.heading));
         let here: Vec<_> = objects.objects_at(&ep.scan, &last).to_vec();
-        rec.pred_obj_id = Some(match (here.is_empty(), &self.actor) {
-            (true, _) => "-1".into(),
+        let best = match (here.is_empty(), &self.actor) {
+            (true, _) => None,
             (false, Some(locator)) => {
                 let names: Vec<String> = here.iter().map(|o| o.name.clone()).collect();
                 let ranked = ask_actor(locator, || Rank {
@@ -115,14 +117,23 @@ impl Locator {
                     candidates: names.clone(),
                 })
                 .await?;
-                here[ranked.first().map(|r| r.0).unwrap_or(0)].obj_id.clone()
+                Some(&here[ranked.first().map(|r| r.0).unwrap_or(0)])
             }
             (false, None) => {
                 return Err(Stop::Other(
                     "the locator needs the embedding model (scripts/setup_models.sh)".into(),
                 ))
             }
-        });
+        };
+        match ep.dataset {
+            DatasetKind::Soon => {
+                let dir = best.and_then(|o| objects.direction(&ep.scan, &last, &o.obj_id));
+                let (h, e) = dir.unwrap_or((crate::env::geometry::wrap_tau(facing), 0.0));
+                rec.obj_heading = Some(h);
+                rec.obj_elevation = Some(e);
+            }
+            _ => rec.pred_obj_id = Some(best.map(|o| o.obj_id.clone()).unwrap_or_else(|| "-1".into())),
+        }
         rec.target_phrase = Some(target);
         Ok(())
     }

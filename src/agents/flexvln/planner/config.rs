@@ -7,6 +7,7 @@
 //! history = "trajectory2"     # trajectory2 | trajectory1 | none
 //! include_guidances = false   # also list the previous guidances
 //! action_space = true         # false: the "w/o action space" ablation
+//! source = "llm"              # llm | oracle: guidance from the ground-truth path, no LLM (an offline ceiling)
 //! ```
 
 use serde::{Deserialize, Serialize};
@@ -30,6 +31,19 @@ pub enum HistoryMode {
     None,
 }
 
+/// Who writes the guidance.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum PlannerSource {
+    /// The paper's LLM planner.
+    #[default]
+    Llm,
+    /// [`super::oracle`]: each guidance written from the ground-truth path with the paper's
+    /// action-description rule, `Finished!` at the goal; no LLM. Not a FlexVLN result: an
+    /// offline ceiling of what the followers and the locator make of ideal guidance.
+    Oracle,
+}
+
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PlannerConfig {
@@ -43,6 +57,8 @@ pub struct PlannerConfig {
     pub include_guidances: bool,
     #[serde(default = "d_true")]
     pub action_space: bool,
+    #[serde(default)]
+    pub source: PlannerSource,
 }
 
 impl Default for PlannerConfig {
@@ -53,6 +69,7 @@ impl Default for PlannerConfig {
             history: HistoryMode::default(),
             include_guidances: false,
             action_space: true,
+            source: PlannerSource::Llm,
         }
     }
 }

@@ -8,14 +8,17 @@
 //! - [`reply`]: the reply schema of structured mode and the strict parser (Thought /
 //!   Direction / Guidance, or `Finished!`), with the action-space check.
 //! - [`config`]: the `[planner]` section.
+//! - [`oracle`]: `source = "oracle"`, the guidance written from the ground-truth path with
+//!   the paper's action-description rule, no LLM (an offline ceiling, labelled as such).
 //!
 //! The planner has no actor: it holds nothing between calls and does no blocking work, so
 //! it asks the gateway actor (the supervised part) directly through [`super::ask`].
 
 pub mod config;
+pub mod oracle;
 pub mod reply;
 
-pub use config::{HistoryMode, PlannerConfig};
+pub use config::{HistoryMode, PlannerConfig, PlannerSource};
 pub use reply::*;
 
 use super::ask::{variant, Question, Role};
