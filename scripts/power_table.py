@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""What the paper's ablation differences (Tables IV-IX: 100 REVERIE val_unseen episodes from
+"""What the paper's ablation differences (Tables IV, VI-VIII and X: 100 REVERIE val_unseen episodes from
 10 scans, 10 each) would need to be significant: the figures of docs/statistics.md.
 
     python3 scripts/power_table.py [--sims 1000] [--resamples 1000] [--seed 0]
@@ -117,13 +117,13 @@ def main():
         ("Table IV: FlexVLN 37 vs w/o verification 34", 3),
         ("Table IV: FlexVLN 37 vs w/o action space 30", 7),
         ("Table IV: FlexVLN 37 vs NavGPT 11", 26),
-        ("Table V: 4 views InternVL 37 vs w/o position 34", 3),
-        ("Table V: 37 vs 8 views BLIP-2 28", 9),
-        ("Table VI: map + multi 37 vs map + single 30", 7),
-        ("Table VI: map + multi 37 vs no map + single 20", 17),
+        ("Table VI: 4 views InternVL 37 vs w/o position 34", 3),
+        ("Table VI: 37 vs 8 views BLIP-2 28", 9),
+        ("Table VII: map + multi 37 vs map + single 30", 7),
+        ("Table VII: map + multi 37 vs no map + single 20", 17),
         ("Table VIII: trajectory #2 37 vs no history 28", 9),
         ("Table VIII: trajectory #2 37 vs #1 33", 4),
-        ("Table IX: GPT-4o 39 vs GPT-4o-mini 37", 2),
+        ("Table X: GPT-4o 39 vs GPT-4o-mini 37", 2),
     ]
     for name, delta in rows:
         nd = max_discordant(delta)

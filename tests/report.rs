@@ -230,7 +230,7 @@ fn a_real_run_is_reported_and_the_page_loads_in_headless_chromium_with_its_plots
         "the oracle note is shown"
     );
     let ledger = flexvln::llm::Ledger::read(&run.join("ledger.jsonl")).unwrap();
-    let cost = md_row(&md, "LLM cost (the paper's Table X)", "rvu-mock");
+    let cost = md_row(&md, "LLM cost (the paper's Table XII)", "rvu-mock");
     assert_eq!(
         cost[2],
         flexvln::report::tables::thousands(ledger.len() as u64),
@@ -490,7 +490,7 @@ fn finished_partial_and_resumed_runs_are_labelled_and_scored_from_their_records(
         "{md}"
     );
     assert!(md.contains("† Objects from ground-truth objects (an oracle)"));
-    // Outcomes by count, and Table X from the ledgers.
+    // Outcomes by count, and Table XII from the ledgers.
     assert_eq!(
         md_row(&md, "Episode outcomes and failure reasons", "success")[1..],
         ["1 (33.3%)", "1 (50.0%)", "–"]
@@ -504,7 +504,7 @@ fn finished_partial_and_resumed_runs_are_labelled_and_scored_from_their_records(
         ["1 (33.3%)", "–", "1 (50.0%)"]
     );
     assert_eq!(
-        md_row(&md, "LLM cost (the paper's Table X)", "done")[1..7],
+        md_row(&md, "LLM cost (the paper's Table XII)", "done")[1..7],
         ["3", "6", "660", "0.0006", "0.1", "1.0"]
     );
     assert_eq!(

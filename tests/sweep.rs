@@ -426,7 +426,7 @@ fn bad_sweep_files_are_refused_with_the_file_the_run_and_the_key() {
         .iter()
         .all(|r| r.config.run.subset == flexvln::benchmark::subset::Subset::Ablation100));
     assert_eq!(shipped.llm.models.keys().collect::<Vec<_>>(), ["gpt4o", "gpt4o-mini"]);
-    let t9 = shipped.runs.iter().find(|r| r.name == "t9-planner_gpt4o").unwrap();
+    let t9 = shipped.runs.iter().find(|r| r.name == "t10-planner_gpt4o").unwrap();
     assert_eq!(t9.config.llm.model_for_role("planner"), Some("gpt4o"));
 }
 
@@ -537,4 +537,88 @@ fn an_experiment_extends_its_base_with_chains_cycles_refused_and_errors_naming_t
     assert!(!nv.verifier.enabled && base.verifier.enabled);
     assert_eq!(nv.llm, base.llm);
     assert_eq!(nv.run, base.run);
+}
+
+/// The paper's table of each ablation, as numbered in the .tex (checked against its captions
+/// by the next test): the config's first line and the sweep's run names say the same.
+const ABLATION_TABLES: &[(&str, &str, &str)] = &[
+    ("ablation_no_verification.toml", "Table IV", "t4-"),
+    ("ablation_no_action_space.toml", "Table IV", "t4-"),
+    ("ablation_no_verification_no_action_space.toml", "Table IV", "t4-"),
+    ("ablation_position_by_planner.toml", "Table VI", "t6-"),
+    ("ablation_single_guidance.toml", "Table VII", "t7-"),
+    ("ablation_no_map.toml", "Table VII", "t7-"),
+    ("ablation_single_guidance_no_map.toml", "Table VII", "t7-"),
+    ("ablation_history_none.toml", "Table VIII", "t8-"),
+    ("ablation_history_trajectory1.toml", "Table VIII", "t8-"),
+    ("ablation_history_guidance_trajectory1.toml", "Table VIII", "t8-"),
+    ("ablation_history_guidance_trajectory2.toml", "Table VIII", "t8-"),
+    ("ablation_ensemble_summed.toml", "Table IX", "t9-"),
+    ("ablation_planner_gpt4o.toml", "Table X", "t10-"),
+];
+
+#[test]
+fn each_ablation_config_and_sweep_run_names_the_papers_table() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let shipped = Sweep::load(&root.join("configs/sweep_ablations.toml")).unwrap();
+    for (file, table, prefix) in ABLATION_TABLES {
+        let text = std::fs::read_to_string(root.join("configs").join(file)).unwrap();
+        let first = text.lines().next().unwrap();
+        let named = first.strip_prefix("# ").unwrap_or(first);
+        assert!(
+            named.starts_with(&format!("{table}:")) || named.starts_with(&format!("{table} (")),
+            "{file}: `{first}` should name {table}"
+        );
+        assert!(
+            first.contains("seeded redraw"),
+            "{file}: the ablation split is a redraw: {first}"
+        );
+        let run = shipped
+            .runs
+            .iter()
+            .find(|r| r.source.file_name().is_some_and(|f| f == *file))
+            .unwrap_or_else(|| panic!("{file} is not in the sweep"));
+        assert!(
+            run.name.starts_with(prefix),
+            "{file}: run `{}` should start with {prefix}",
+            run.name
+        );
+    }
+}
+
+#[ignore = "needs the paper's text in ../shared/paper: run scripts/test.sh"]
+#[test]
+fn the_ablation_table_numbers_are_the_papers() {
+    let tex = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/paper/flexvln-paper.tex.txt");
+    let tex = std::fs::read_to_string(&tex).unwrap_or_else(|e| panic!("{}: {e}", tex.display()));
+    // Tables in the order they appear, by their captions.
+    let captions: Vec<&str> = tex
+        .split("\\begin{table}")
+        .skip(1)
+        .map(|t| t.split("\\caption{").nth(1).unwrap_or(""))
+        .collect();
+    let roman = ["I", "II", "III", "IV", "V", "VI", "VII", "VIII", "IX", "X", "XI", "XII"];
+    assert_eq!(captions.len(), roman.len(), "the paper has twelve tables");
+    let number = |needle: &str| {
+        let i = captions
+            .iter()
+            .position(|c| c.contains(needle))
+            .unwrap_or_else(|| panic!("no table `{needle}`"));
+        format!("Table {}", roman[i])
+    };
+    for (caption, table) in [
+        ("feasibility verification", "Table IV"),
+        ("environmental perception", "Table VI"),
+        ("feeding guidances", "Table VII"),
+        ("navigation history", "Table VIII"),
+        ("various Instruction Followers", "Table IX"),
+        ("(M)LLM Planners", "Table X"),
+        ("object locators", "Table XI"),
+        ("LLM calls", "Table XII"),
+    ] {
+        assert_eq!(number(caption), table, "{caption}");
+        assert!(ABLATION_TABLES
+            .iter()
+            .all(|(_, t, _)| *t != table || number(caption) == *t));
+    }
 }

@@ -83,13 +83,13 @@ impl Totals {
         self.queue_wait_s += r.queue_wait_ms / 1000.0;
     }
 
-    /// Tokens paid for (prompt + completion of non-cached calls): Table X's "total tokens".
+    /// Tokens paid for (prompt + completion of non-cached calls): Table XII's "total tokens".
     pub fn total_tokens(&self) -> u64 {
         self.prompt_tokens + self.completion_tokens
     }
 }
 
-/// Summaries of a ledger: the paper's Table X columns per run, role, model and episode.
+/// Summaries of a ledger: the paper's Table XII columns per run, role, model and episode.
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct LedgerSummary {
     pub total: Totals,

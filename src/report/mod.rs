@@ -11,7 +11,7 @@
 //! The page ([`html`]) holds, in order: the runs; one metric table per dataset and split laid
 //! out like the paper's tables, one row per run, labelled with its config, LLMs and
 //! perception source (oracle annotations are flagged; CVDN-target is "reconstructed");
-//! Table X's cost columns per run and per role; latency percentiles per model; outcomes and
+//! Table XII's cost columns per run and per role; latency percentiles per model; outcomes and
 //! failure reasons by count; and trajectory plots ([`plot`]) for a capped number of
 //! episodes per run (the first `--plots N` in split order plus up to N failed ones), each in
 //! a closed `<details>` so that a page of thousands of episodes stays light. No external

@@ -3,7 +3,7 @@
 //! - metrics: one table per dataset and split, one row per run, the paper's columns in the
 //!   paper's order (REVERIE Table I: TL, OSR, SR, SPL | RGS, RGSPL; R2R: TL, NE, SR, OSR,
 //!   SPL, nDTW; SOON Table II: TL, OSR, SR, SPL | RGSPL; CVDN-target Table III: TL, GP);
-//! - cost: Table X's columns (LLM calls, total tokens, cost, inference time) per run, then
+//! - cost: Table XII's columns (LLM calls, total tokens, cost, inference time) per run, then
 //!   per role;
 //! - latency percentiles per model; episode outcomes and failure reasons by count.
 //!
@@ -306,7 +306,7 @@ pub fn dataset_title(kind: DatasetKind) -> &'static str {
     }
 }
 
-/// `1234567` → `1,234,567` (the paper's Table X).
+/// `1234567` → `1,234,567` (the paper's Table XII).
 pub fn thousands(n: u64) -> String {
     let s = n.to_string();
     let mut out = String::new();
@@ -480,7 +480,7 @@ fn units_note(spec: &[(&str, Vec<(&str, &str)>)]) -> String {
     }
 }
 
-/// Table X: LLM calls, total tokens, cost and inference time per run.
+/// Table XII: LLM calls, total tokens, cost and inference time per run.
 pub fn cost_table(runs: &[RunSummary]) -> Table {
     let columns = vec![
         col("Run", Align::Left),
@@ -513,7 +513,7 @@ pub fn cost_table(runs: &[RunSummary]) -> Table {
         .collect();
     Table {
         id: "cost".into(),
-        title: "LLM cost (the paper's Table X)".into(),
+        title: "LLM cost (the paper's Table XII)".into(),
         groups: Vec::new(),
         lead: 0,
         columns,
@@ -524,7 +524,7 @@ pub fn cost_table(runs: &[RunSummary]) -> Table {
     }
 }
 
-/// Table X per role.
+/// Table XII per role.
 pub fn role_table(runs: &[RunSummary]) -> Table {
     let columns = vec![
         col("Run", Align::Left),
