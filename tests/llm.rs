@@ -957,3 +957,48 @@ fn token_estimates_use_tiktoken_for_openai_models_and_chars_otherwise() {
     // (4 + 1) + (4 + 2 + 100)
     assert_eq!(tokens::estimate_prompt(&m, &msgs), 111);
 }
+
+#[tokio::test]
+async fn a_model_named_by_an_environment_variable_calls_its_url_and_an_unset_one_is_named() {
+    let server = MockServer::spawn(MockConfig::default()).unwrap();
+    // A variable name of this test's own: no other test reads it.
+    let var = "FLEXVLN_TEST_VLLM_URL_BASE_URL_ENV";
+    let cfg = config(&server, |m| {
+        m.base_url = None;
+        m.base_url_env = Some(var.into());
+    });
+    cfg.validate(Path::new("exp.toml")).unwrap();
+    std::env::remove_var(var);
+    let dir = tempfile::tempdir().unwrap();
+    let ledger = Arc::new(Ledger::open("t", None).unwrap());
+    let cache = Arc::new(ResponseCache::new(CacheMode::Off, dir.path().join("cache")));
+    let e = Gateway::build(&cfg, cache.clone(), ledger.clone(), &GatewayOptions::default())
+        .err()
+        .expect("an unset variable is an error")
+        .to_string();
+    assert!(
+        e.contains(var) && e.contains("llm.models.m.base_url_env") && e.contains("is not set"),
+        "{e}"
+    );
+    std::env::set_var(var, "not a url");
+    let e = Gateway::build(&cfg, cache.clone(), ledger.clone(), &GatewayOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains(var) && e.contains("not an http(s) URL"), "{e}");
+    // Set: the calls go there, and no OpenAI key is asked for.
+    std::env::set_var(var, server.base_url());
+    let gw = Gateway::build(&cfg, cache, ledger, &GatewayOptions::default()).unwrap();
+    assert_eq!(gw.chat(ask("hi")).await.unwrap().content, "echo: hi");
+    assert_eq!(server.request_count(), 1);
+    std::env::remove_var(var);
+    // Not together with base_url; a URL in place of the name is refused.
+    let mut both = cfg.clone();
+    both.models.get_mut("m").unwrap().base_url = Some(server.base_url());
+    let e = both.validate(Path::new("exp.toml")).unwrap_err().to_string();
+    assert!(e.contains("llm.models.m.base_url_env"), "{e}");
+    let mut url = cfg.clone();
+    url.models.get_mut("m").unwrap().base_url_env = Some("http://127.0.0.1:8000/v1".into());
+    let e = url.validate(Path::new("exp.toml")).unwrap_err().to_string();
+    assert!(e.contains("the NAME of an environment variable"), "{e}");
+}

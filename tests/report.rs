@@ -212,7 +212,7 @@ fn a_real_run_is_reported_and_the_page_loads_in_headless_chromium_with_its_plots
         [
             "rvu-mock",
             "rvu_mock",
-            "mock-model",
+            "mock-model§",
             "annotations (oracle objects)†",
             "6 [split: 3,521]"
         ]
@@ -228,6 +228,17 @@ fn a_real_run_is_reported_and_the_page_loads_in_headless_chromium_with_its_plots
     assert!(
         md.contains("† Objects from REVERIE ground-truth object annotations"),
         "the oracle note is shown"
+    );
+    // The verifier judged text, not the view's image: labelled in metrics.json and the report.
+    assert!(
+        metrics["verifier_evidence"]
+            .as_str()
+            .is_some_and(|n| n.contains("not its image")),
+        "{metrics}"
+    );
+    assert!(
+        md.contains("§ Verifier: the verifier judged the text of the chosen view's ground-truth objects"),
+        "the text-verifier note is shown"
     );
     let ledger = flexvln::llm::Ledger::read(&run.join("ledger.jsonl")).unwrap();
     let cost = md_row(&md, "LLM cost (the paper's Table XII)", "rvu-mock");

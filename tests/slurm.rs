@@ -455,14 +455,14 @@ fn slurm_array_shards_merge_into_the_unsharded_run_and_a_cancelled_task_resumes(
     let work = tempfile::Builder::new().prefix("flexvln-slurm-runs").tempdir().unwrap();
     let w = work.path();
     // The shipped experiment, with the response cache off so that every run really calls.
-    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/reverie_val_unseen_gpt4o_mini.toml");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/reverie_val_unseen_gpt4o_mini_openai.toml");
     let text = std::fs::read_to_string(&shipped).unwrap();
     assert!(
         text.contains("mode = \"read-write\""),
         "{}: no cache mode to turn off",
         shipped.display()
     );
-    let config = w.join("reverie_val_unseen_gpt4o_mini.toml");
+    let config = w.join("reverie_val_unseen_gpt4o_mini_openai.toml");
     std::fs::write(&config, text.replace("mode = \"read-write\"", "mode = \"off\"")).unwrap();
     let bin = env!("CARGO_BIN_EXE_flexvln");
     let eval_args = "--concurrency 2";

@@ -12,7 +12,7 @@
 #
 # Configure it with the environment below (a Job's pod template cannot change once the Job
 # exists: edit this file, or delete the Job and apply it again, which resumes every shard):
-#   FLEXVLN_CONFIG       experiment file (in the image)   default configs/reverie_val_unseen_gpt4o_mini.toml
+#   FLEXVLN_CONFIG       experiment file (in the image)   default configs/reverie_val_unseen_gpt4o_mini_openai.toml
 #   FLEXVLN_OUT          the run's directory (shared)     default /runs/flexvln-eval
 #   FLEXVLN_SHARD_COUNT  N: keep it equal to spec.completions (flexvln also reads it, with
 #                        JOB_COMPLETION_INDEX, when no --shard is given)     default 4
@@ -43,7 +43,7 @@ spec:
           resources:
             requests: {cpu: "2", memory: 4Gi}
           env:
-            - {name: FLEXVLN_CONFIG, value: configs/reverie_val_unseen_gpt4o_mini.toml}
+            - {name: FLEXVLN_CONFIG, value: configs/reverie_val_unseen_gpt4o_mini_openai.toml}
             - {name: FLEXVLN_OUT, value: /runs/flexvln-eval}
             - {name: FLEXVLN_SHARD_COUNT, value: "4"}
             - {name: FLEXVLN_BIN, value: flexvln}
@@ -69,7 +69,7 @@ spec:
                 exec "$bin" eval --resume "$shard" ${FLEXVLN_EVAL_ARGS:-}
               fi
               # The config as an absolute path: a resume reads it from the manifest.
-              c="${FLEXVLN_CONFIG:-configs/reverie_val_unseen_gpt4o_mini.toml}"
+              c="${FLEXVLN_CONFIG:-configs/reverie_val_unseen_gpt4o_mini_openai.toml}"
               config="$(cd "$(dirname "$c")" && pwd)/$(basename "$c")"
               # shellcheck disable=SC2086
               exec "$bin" eval --config "$config" --shard "$i/$n" --out "$shard" \

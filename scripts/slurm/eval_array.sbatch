@@ -11,7 +11,7 @@
 # continues it with `flexvln eval --resume`: finished episodes are kept, the rest run.
 #
 # Environment (sbatch passes the submitting shell's environment to the job):
-#   FLEXVLN_CONFIG     experiment file            (default configs/reverie_val_unseen_gpt4o_mini.toml)
+#   FLEXVLN_CONFIG     experiment file            (default configs/reverie_val_unseen_gpt4o_mini_openai.toml)
 #   FLEXVLN_OUT        the sweep's directory       (default runs/slurm-$SLURM_ARRAY_JOB_ID); shard I is
 #                      $FLEXVLN_OUT/shard-I, the merge $FLEXVLN_OUT/merged
 #   FLEXVLN_SHARDS     N, the number of shards     (default: the array's size when it is 0..N-1;
@@ -55,7 +55,7 @@ fi
 case "$count" in '' | *[!0-9]*) die "FLEXVLN_SHARDS=$count: not a number" ;; esac
 [ "$index" -lt "$count" ] || die "array index $index is not below FLEXVLN_SHARDS=$count"
 
-config=${FLEXVLN_CONFIG:-configs/reverie_val_unseen_gpt4o_mini.toml}
+config=${FLEXVLN_CONFIG:-configs/reverie_val_unseen_gpt4o_mini_openai.toml}
 [ -f "$config" ] || die "FLEXVLN_CONFIG=$config: no such file (from $PWD)"
 config=$(realpath "$config")
 out=${FLEXVLN_OUT:-runs/slurm-${SLURM_ARRAY_JOB_ID:-$SLURM_JOB_ID}}

@@ -11,7 +11,7 @@
 #   FLEXVLN_SHARDS=8 FLEXVLN_OUT=runs/rvu FLEXVLN_ARRAY=3 scripts/slurm/submit.sh   # task 3 again
 #
 # Environment (passed on to the jobs; each file documents the ones it reads):
-#   FLEXVLN_CONFIG       experiment file          (default configs/reverie_val_unseen_gpt4o_mini.toml)
+#   FLEXVLN_CONFIG       experiment file          (default configs/reverie_val_unseen_gpt4o_mini_openai.toml)
 #   FLEXVLN_OUT          the sweep's directory     (default runs/slurm-<date>-<time>; required
 #                        with FLEXVLN_ARRAY); logs go to $FLEXVLN_OUT/logs
 #   FLEXVLN_SHARDS       N, the number of shards   (default 4)
@@ -39,7 +39,7 @@ if [ -n "${FLEXVLN_ARRAY:-}" ] && [ -z "${FLEXVLN_OUT:-}" ]; then
     die "FLEXVLN_ARRAY resubmits tasks of an earlier submission: set FLEXVLN_OUT to its directory"
 fi
 export FLEXVLN_OUT=${FLEXVLN_OUT:-runs/slurm-$(date +%Y%m%d-%H%M%S)}
-export FLEXVLN_CONFIG=${FLEXVLN_CONFIG:-configs/reverie_val_unseen_gpt4o_mini.toml}
+export FLEXVLN_CONFIG=${FLEXVLN_CONFIG:-configs/reverie_val_unseen_gpt4o_mini_openai.toml}
 array=${FLEXVLN_ARRAY:-0-$((FLEXVLN_SHARDS - 1))}
 read -r -a sbatch_args <<<"${FLEXVLN_SBATCH_ARGS:-}"
 [ -f "$FLEXVLN_CONFIG" ] || die "FLEXVLN_CONFIG=$FLEXVLN_CONFIG: no such file (from $PWD)"

@@ -5,6 +5,7 @@
 //! ```toml
 //! [llm.models.planner]              # a model key: what requests and roles name
 //! base_url = "https://api.openai.com/v1"   # optional: $OPENAI_BASE_URL, else OpenAI
+//! # base_url_env = "FLEXVLN_VLLM_URL"  # or: the NAME of a variable holding the URL (a vLLM server)
 //! api_key_env = "OPENAI_API_KEY"    # the NAME of the variable; keys never go in files
 //! model = "gpt-4o-mini"
 //! temperature = 0.0
@@ -114,6 +115,10 @@ pub enum Tokenizer {
 pub struct ModelConfig {
     #[serde(default)]
     pub base_url: Option<String>,
+    /// The NAME of an environment variable holding the base URL (e.g. of the vLLM server
+    /// serving an open model): read when the gateway starts, an error naming it when unset.
+    #[serde(default)]
+    pub base_url_env: Option<String>,
     #[serde(default)]
     pub api_key_env: Option<String>,
     pub model: String,
@@ -277,6 +282,7 @@ impl ModelConfig {
     pub fn new(model: &str, base_url: Option<String>) -> ModelConfig {
         ModelConfig {
             base_url,
+            base_url_env: None,
             api_key_env: None,
             model: model.to_string(),
             temperature: 0.0,
@@ -301,7 +307,17 @@ impl ModelConfig {
 
     /// The endpoint base: configured, else `$OPENAI_BASE_URL`, else OpenAI's. (A spawned
     /// engine's address is only known once it runs: see [`super::engine::LocalEngine`].)
+    /// With `base_url_env`, its variable's value (`${VAR}` when unset: [`Self::endpoint`]
+    /// is the checked form).
     pub fn resolved_base_url(&self) -> String {
+        if let Some(var) = &self.base_url_env {
+            return std::env::var(var)
+                .ok()
+                .filter(|s| !s.is_empty())
+                .unwrap_or_else(|| format!("${{{var}}}"))
+                .trim_end_matches('/')
+                .to_string();
+        }
         self.base_url
             .clone()
             .or_else(|| std::env::var("OPENAI_BASE_URL").ok().filter(|s| !s.is_empty()))
@@ -310,13 +326,33 @@ impl ModelConfig {
             .to_string()
     }
 
+    /// The endpoint base to call, checked: an unset `base_url_env` variable, or one that is
+    /// not an http(s) URL, is an error naming the variable and the field (`key`: the model key).
+    pub fn endpoint(&self, key: &str) -> Result<String, String> {
+        let Some(var) = &self.base_url_env else {
+            return Ok(self.resolved_base_url());
+        };
+        let field = format!("llm.models.{key}.base_url_env");
+        match std::env::var(var).ok().filter(|s| !s.trim().is_empty()) {
+            None => Err(format!(
+                "model `{key}`: environment variable {var} ({field}) is not set: set it to the base URL of the OpenAI-compatible server (e.g. vLLM) serving {}, e.g. http://127.0.0.1:8000/v1",
+                self.model
+            )),
+            Some(url) if !reqwest::Url::parse(&url).is_ok_and(|u| matches!(u.scheme(), "http" | "https")) => Err(format!(
+                "model `{key}`: environment variable {var} ({field}) holds `{}`, not an http(s) URL",
+                crate::redact::mask_url(&url)
+            )),
+            Some(url) => Ok(url.trim_end_matches('/').to_string()),
+        }
+    }
+
     /// The name of the variable holding the key: configured, else `OPENAI_API_KEY` when the
     /// model talks to OpenAI's defaults (as OpenAI's SDKs do), else none.
     /// A spawned engine needs no key.
     pub fn resolved_key_env(&self) -> Option<String> {
         match (&self.api_key_env, &self.base_url) {
             (Some(k), _) => Some(k.clone()),
-            (None, None) if !self.spawn => Some("OPENAI_API_KEY".to_string()),
+            (None, None) if !self.spawn && self.base_url_env.is_none() => Some("OPENAI_API_KEY".to_string()),
             (None, _) => None,
         }
     }
@@ -454,6 +490,20 @@ impl LlmConfig {
                     return Err(bad(
                         f("base_url"),
                         &format!("an http(s) URL, found `{}`", crate::redact::mask_url(url)),
+                    ));
+                }
+            }
+            if let Some(v) = &m.base_url_env {
+                if m.base_url.is_some() || m.spawn {
+                    return Err(bad(
+                        f("base_url_env"),
+                        "no base_url_env together with base_url or spawn = true (one says where the model is)",
+                    ));
+                }
+                if v.is_empty() || v.contains(char::is_whitespace) || v.contains("://") {
+                    return Err(bad(
+                        f("base_url_env"),
+                        "the NAME of an environment variable holding the URL (not the URL itself)",
                     ));
                 }
             }

@@ -240,7 +240,7 @@ impl Gateway {
                     )))
                 }
             };
-            let url = chat_url(&cfg.resolved_base_url());
+            let url = chat_url(&cfg.endpoint(key).map_err(LlmError::Config)?);
             let limiter = match limiters.get(&(url.clone(), cfg.model.clone())) {
                 Some(l) => l.clone(),
                 None => {

@@ -41,6 +41,8 @@ pub struct RunManifest {
     pub perception_source: String,
     /// `config.planner.source` (`llm` for manifests written before the key existed).
     pub planner_source: String,
+    /// The verifier ran on text (the rule of [`crate::run::dir::labels`]).
+    pub text_verifier: bool,
     /// Role → (model key, provider model name), from `config.llm.roles` and `models`.
     pub roles: BTreeMap<String, (String, String)>,
     /// `(index, count)` of a shard.
@@ -136,6 +138,9 @@ impl RunManifest {
             .and_then(Value::as_str)
             .unwrap_or("llm")
             .to_string();
+        let text_verifier = crate::run::dir::labels(&Value::Object(config.clone()))
+            .iter()
+            .any(|(k, _)| *k == "verifier_evidence");
         let provider = |key: &str| {
             m.get("models")
                 .and_then(|ms| ms.get(key))
@@ -174,6 +179,7 @@ impl RunManifest {
             git_revision: m.get("git_revision").and_then(Value::as_str).map(str::to_string),
             perception_source,
             planner_source,
+            text_verifier,
             roles,
             shard,
             merged_from: m

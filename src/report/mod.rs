@@ -315,6 +315,13 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         None => (f.manifest.planner_source == "oracle")
             .then(|| crate::agents::flexvln::planner::oracle::ORACLE_PLANNER_NOTE.to_string()),
     };
+    let verifier_note = match &f.metrics {
+        Some(m) => m.get("verifier_evidence").and_then(|v| v.as_str()).map(str::to_string),
+        None => f
+            .manifest
+            .text_verifier
+            .then(|| crate::run::dir::TEXT_VERIFIER_NOTE.to_string()),
+    };
     let (metrics, oracle_note, reconstructed) = match &f.metrics {
         Some(m) => {
             let mut values = BTreeMap::new();
@@ -394,6 +401,7 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         perception: f.manifest.perception_source.clone(),
         oracle_note,
         planner_note,
+        verifier_note,
         dataset: kind,
         split: f.manifest.split.clone(),
         reconstructed,

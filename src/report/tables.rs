@@ -239,6 +239,8 @@ pub struct RunSummary {
     pub oracle_note: Option<String>,
     /// What `metrics.json` says when the oracle planner wrote the guidance (`planner_source`).
     pub planner_note: Option<String>,
+    /// What `metrics.json` says when the verifier saw text, not an image (`verifier_evidence`).
+    pub verifier_note: Option<String>,
     pub dataset: DatasetKind,
     pub split: String,
     /// CVDN-target, rebuilt by flexvln.
@@ -355,6 +357,7 @@ fn episodes_cell(r: &RunSummary) -> String {
 
 const ORACLE_MARK: &str = "†";
 const PLANNER_MARK: &str = "‡";
+const VERIFIER_MARK: &str = "§";
 
 /// One metric table per (dataset, split), in the order the runs first name them.
 pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
@@ -383,6 +386,7 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             let mut notes = Vec::new();
             let mut oracle_notes: BTreeSet<&str> = BTreeSet::new();
             let mut planner_notes: BTreeSet<&str> = BTreeSet::new();
+            let mut verifier_notes: BTreeSet<&str> = BTreeSet::new();
             let mut ci_notes: Vec<String> = Vec::new();
             let mut ci_level = None;
             let rows = group
@@ -404,6 +408,13 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
                             }
                         }
                         None => r.llm.clone(),
+                    };
+                    let llm = match &r.verifier_note {
+                        Some(n) => {
+                            verifier_notes.insert(n);
+                            format!("{llm}{VERIFIER_MARK}")
+                        }
+                        None => llm,
                     };
                     let mut row = vec![r.name.clone(), r.config.clone(), llm, perception, episodes_cell(r)];
                     for (_, cols) in &spec {
@@ -439,6 +450,9 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             }
             for n in planner_notes {
                 notes.push(format!("{PLANNER_MARK} {n}."));
+            }
+            for n in verifier_notes {
+                notes.push(format!("{VERIFIER_MARK} Verifier: {n}."));
             }
             if group.iter().any(|r| r.status == RunStatus::Partial) {
                 notes.push("partial: the run has no metrics.json of its own yet (in progress or interrupted); its metrics are recomputed from the episodes recorded so far, per episode.".into());
@@ -759,6 +773,7 @@ mod tests {
             perception: "annotations".into(),
             oracle_note: None,
             planner_note: None,
+            verifier_note: None,
             dataset: kind,
             split: "val_unseen".into(),
             reconstructed: false,

@@ -156,12 +156,20 @@ pub fn submission_entries(records: &[EpisodeRecord]) -> Vec<crate::benchmark::su
 ///
 /// - `perception_objects`: every source but `precomputed` reads REVERIE's ground-truth
 ///   objects ([`ORACLE_NOTE`]).
+/// - `verifier_evidence`: the verifier judged text, not the image of the chosen view (every
+///   perception source but `vlm`) ([`TEXT_VERIFIER_NOTE`]).
 /// - `planner_source`: the oracle planner wrote the guidance
 ///   ([`crate::agents::flexvln::planner::oracle::ORACLE_PLANNER_NOTE`]).
 pub fn labels(config: &serde_json::Value) -> Vec<(&'static str, &'static str)> {
     let mut out = Vec::new();
     if config["perception"]["source"] != "precomputed" {
         out.push(("perception_objects", ORACLE_NOTE));
+    }
+    let verifies = config["verifier"]["enabled"] != false
+        && config["planner"]["source"] != "oracle"
+        && config["run"]["mode"] != "follower";
+    if verifies && config["perception"]["source"] != "vlm" {
+        out.push(("verifier_evidence", TEXT_VERIFIER_NOTE));
     }
     if config["planner"]["source"] == "oracle" {
         out.push((
@@ -171,6 +179,9 @@ pub fn labels(config: &serde_json::Value) -> Vec<(&'static str, &'static str)> {
     }
     out
 }
+
+/// What `metrics.json` says when the verifier saw text instead of an image.
+pub const TEXT_VERIFIER_NOTE: &str = "the verifier judged the text of the chosen view's ground-truth objects, not its image (the paper's Qwen2-VL sees the image; perception.source = \"vlm\" gives it)";
 
 /// What `metrics.json` says when perception used ground-truth annotations.
 pub const ORACLE_NOTE: &str =
