@@ -11,7 +11,7 @@
 //! The page ([`html`]) holds, in order: the runs; one metric table per dataset and split laid
 //! out like the paper's tables, one row per run, labelled with its config, LLMs and
 //! perception source (oracle annotations are flagged; CVDN-target is "reconstructed");
-//! Table X's cost columns per run and per role; latency percentiles per model; outcomes and
+//! Table XII's cost columns per run and per role; latency percentiles per model; outcomes and
 //! failure reasons by count; and trajectory plots ([`plot`]) for a capped number of
 //! episodes per run (the first `--plots N` in split order plus up to N failed ones), each in
 //! a closed `<details>` so that a page of thousands of episodes stays light. No external
@@ -313,6 +313,19 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         .collect();
     let mut notes = f.notes.clone();
     let metrics_path = f.dir.join("metrics.json");
+    let planner_note = match &f.metrics {
+        Some(m) => m.get("planner_source").and_then(|v| v.as_str()).map(str::to_string),
+        // The rule eval and merge apply when they write metrics.json.
+        None => (f.manifest.planner_source == "oracle")
+            .then(|| crate::agents::flexvln::planner::oracle::ORACLE_PLANNER_NOTE.to_string()),
+    };
+    let verifier_note = match &f.metrics {
+        Some(m) => m.get("verifier_evidence").and_then(|v| v.as_str()).map(str::to_string),
+        None => f
+            .manifest
+            .text_verifier
+            .then(|| crate::run::dir::TEXT_VERIFIER_NOTE.to_string()),
+    };
     let (metrics, oracle_note, reconstructed) = match &f.metrics {
         Some(m) => {
             let mut values = BTreeMap::new();
@@ -393,6 +406,8 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         llm: llm_label(&f.manifest.roles),
         perception: f.manifest.perception_source.clone(),
         oracle_note,
+        planner_note,
+        verifier_note,
         dataset: kind,
         split: f.manifest.split.clone(),
         reconstructed,

@@ -3,7 +3,7 @@
 //! - metrics: one table per dataset and split, one row per run, the paper's columns in the
 //!   paper's order (REVERIE Table I: TL, OSR, SR, SPL | RGS, RGSPL; R2R: TL, NE, SR, OSR,
 //!   SPL, nDTW; SOON Table II: TL, OSR, SR, SPL | RGSPL; CVDN-target Table III: TL, GP);
-//! - cost: Table X's columns (LLM calls, total tokens, cost, inference time) per run, then
+//! - cost: Table XII's columns (LLM calls, total tokens, cost, inference time) per run, then
 //!   per role;
 //! - latency percentiles per model; episode outcomes and failure reasons by count.
 //!
@@ -241,6 +241,10 @@ pub struct RunSummary {
     pub perception: String,
     /// What `metrics.json` says about the objects perception used (the oracle note).
     pub oracle_note: Option<String>,
+    /// What `metrics.json` says when the oracle planner wrote the guidance (`planner_source`).
+    pub planner_note: Option<String>,
+    /// What `metrics.json` says when the verifier saw text, not an image (`verifier_evidence`).
+    pub verifier_note: Option<String>,
     pub dataset: DatasetKind,
     pub split: String,
     /// CVDN-target, rebuilt by flexvln.
@@ -308,7 +312,7 @@ pub fn dataset_title(kind: DatasetKind) -> &'static str {
     }
 }
 
-/// `1234567` → `1,234,567` (the paper's Table X).
+/// `1234567` → `1,234,567` (the paper's Table XII).
 pub fn thousands(n: u64) -> String {
     let s = n.to_string();
     let mut out = String::new();
@@ -356,6 +360,8 @@ fn episodes_cell(r: &RunSummary) -> String {
 }
 
 const ORACLE_MARK: &str = "†";
+const PLANNER_MARK: &str = "‡";
+const VERIFIER_MARK: &str = "§";
 
 /// One metric table per (dataset, split), in the order the runs first name them.
 pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
@@ -383,6 +389,8 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             }
             let mut notes = Vec::new();
             let mut oracle_notes: BTreeSet<&str> = BTreeSet::new();
+            let mut planner_notes: BTreeSet<&str> = BTreeSet::new();
+            let mut verifier_notes: BTreeSet<&str> = BTreeSet::new();
             let mut ci_notes: Vec<String> = Vec::new();
             let mut ci_level = None;
             let rows = group
@@ -395,7 +403,24 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
                         }
                         None => r.perception.clone(),
                     };
-                    let mut row = vec![r.name.clone(), r.agent.clone(), r.config.clone(), r.llm.clone(), perception, episodes_cell(r)];
+                    let llm = match &r.planner_note {
+                        Some(n) => {
+                            planner_notes.insert(n);
+                            match r.llm.as_str() {
+                                "–" => format!("oracle planner, no LLM{PLANNER_MARK}"),
+                                llm => format!("oracle planner{PLANNER_MARK}; {llm}"),
+                            }
+                        }
+                        None => r.llm.clone(),
+                    };
+                    let llm = match &r.verifier_note {
+                        Some(n) => {
+                            verifier_notes.insert(n);
+                            format!("{llm}{VERIFIER_MARK}")
+                        }
+                        None => llm,
+                    };
+                    let mut row = vec![r.name.clone(), r.agent.clone(), r.config.clone(), llm, perception, episodes_cell(r)];
                     for (_, cols) in &spec {
                         row.extend(cols.iter().map(|(k, _)| r.metrics.get(*k).map(|v| fixed(*v, 2)).unwrap_or_else(|| "–".into())));
                     }
@@ -428,6 +453,12 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             notes.extend(ci_notes);
             for n in oracle_notes {
                 notes.push(format!("{ORACLE_MARK} Objects from {n}: not comparable with the paper's detector-based results."));
+            }
+            for n in planner_notes {
+                notes.push(format!("{PLANNER_MARK} {n}."));
+            }
+            for n in verifier_notes {
+                notes.push(format!("{VERIFIER_MARK} Verifier: {n}."));
             }
             if group.iter().any(|r| r.status == RunStatus::Partial) {
                 notes.push("partial: the run has no metrics.json of its own yet (in progress or interrupted); its metrics are recomputed from the episodes recorded so far, per episode.".into());
@@ -469,7 +500,7 @@ fn units_note(spec: &[(&str, Vec<(&str, &str)>)]) -> String {
     }
 }
 
-/// Table X: LLM calls, total tokens, cost and inference time per run.
+/// Table XII: LLM calls, total tokens, cost and inference time per run.
 pub fn cost_table(runs: &[RunSummary]) -> Table {
     let columns = vec![
         col("Run", Align::Left),
@@ -502,7 +533,7 @@ pub fn cost_table(runs: &[RunSummary]) -> Table {
         .collect();
     Table {
         id: "cost".into(),
-        title: "LLM cost (the paper's Table X)".into(),
+        title: "LLM cost (the paper's Table XII)".into(),
         groups: Vec::new(),
         lead: 0,
         columns,
@@ -578,7 +609,7 @@ pub fn agent_table(runs: &[RunSummary]) -> Table {
     }
 }
 
-/// Table X per role.
+/// Table XII per role.
 pub fn role_table(runs: &[RunSummary]) -> Table {
     let columns = vec![
         col("Run", Align::Left),
@@ -816,6 +847,8 @@ mod tests {
             llm: "gpt-4o-mini".into(),
             perception: "annotations".into(),
             oracle_note: None,
+            planner_note: None,
+            verifier_note: None,
             dataset: kind,
             split: "val_unseen".into(),
             reconstructed: false,

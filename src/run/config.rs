@@ -45,7 +45,7 @@ use std::path::{Path, PathBuf};
 use crate::agents::flexvln::followers::{EnsembleMode, FollowerConfig};
 use crate::agents::flexvln::locator::LocatorConfig;
 use crate::agents::flexvln::perception::{PerceptionConfig, PerceptionSource};
-use crate::agents::flexvln::planner::PlannerConfig;
+use crate::agents::flexvln::planner::{PlannerConfig, PlannerSource};
 use crate::agents::flexvln::verifier::VerifierConfig;
 use crate::agents::navgpt::NavGptConfig;
 use crate::agents::AgentKind;
@@ -338,6 +338,20 @@ impl ExperimentConfig {
                     .into(),
             ));
         }
+        if self.planner.source == PlannerSource::Oracle {
+            if self.run.mode == RunMode::Follower {
+                return Err(bad(
+                    "planner.source",
+                    "\"llm\" in a follower-only run (run.mode = \"follower\" has no planner; the oracle planner runs in the default mode)".into(),
+                ));
+            }
+            if self.verifier.enabled {
+                return Err(bad(
+                    "verifier.enabled",
+                    "false with planner.source = \"oracle\" (the oracle's guidance is feasible by construction: nothing to verify)".into(),
+                ));
+            }
+        }
         if self.run.instructions == InstructionSource::Fine && self.run.dataset != DatasetName::Reverie {
             return Err(bad(
                 "run.instructions",
@@ -349,9 +363,11 @@ impl ExperimentConfig {
 
     /// The roles this experiment calls an LLM for.
     pub fn roles_needed(&self) -> Vec<&'static str> {
+        // The datasets whose episodes end with FlexVLN's Object Locator.
+        let grounded = matches!(self.run.dataset, DatasetName::Reverie | DatasetName::Soon);
         let reverie = self.run.dataset == DatasetName::Reverie;
         match self.agent() {
-            AgentKind::Flexvln => self.flexvln().roles_needed(reverie),
+            AgentKind::Flexvln => self.flexvln().roles_needed(grounded),
             AgentKind::Navgpt => self.navgpt().roles_needed(reverie),
         }
     }

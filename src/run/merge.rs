@@ -150,13 +150,7 @@ fn merge_into(root: &DataRoot, runs: &[PathBuf], first: &Path, target: &RunDir) 
     }
     let dataset = base.dataset_kind()?;
     let scoring = ScoringContext::load(root, dataset, &base.split)?;
-    let metrics = write_results(
-        &scoring,
-        &mut records,
-        selection.len(),
-        base.oracle_perception(),
-        target.path(),
-    )?;
+    let metrics = write_results(&scoring, &mut records, selection.len(), &base.config, target.path())?;
     let lines = |it: &mut dyn Iterator<Item = String>| it.map(|l| l + "\n").collect::<String>();
     target.write(
         "episodes.jsonl",

@@ -15,7 +15,8 @@ use super::ask::{Asker, Role, Stop};
 use super::describe::{self, MoveText, Surroundings};
 use super::followers::arbiter::Arbiter;
 use super::followers::{decide, summed, Choice, Decision, EnsembleMode, Follow, TextKind};
-use super::planner::{PlanInput, Planner, PlannerOutput};
+use super::planner::oracle::{self, OraclePlan};
+use super::planner::{PlanInput, Planner, PlannerOutput, PlannerSource};
 use super::verifier::{Verifier, VerifyInput};
 use super::Shared;
 use crate::agents::baseline::episode_rng;
@@ -34,9 +35,10 @@ pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
         return rec;
     };
     let mut walk = Walk::new(&shared, &ep, &graph);
-    let walked = match shared.settings.followers_only {
-        false => walk.flexvln(&mut rec).await,
-        true => walk.followers_alone(&mut rec).await,
+    let walked = match (shared.settings.followers_only, shared.settings.planner.source) {
+        (true, _) => walk.followers_alone(&mut rec).await,
+        (false, PlannerSource::Llm) => walk.flexvln(&mut rec).await,
+        (false, PlannerSource::Oracle) => walk.oracle(&mut rec).await,
     };
     let outcome = match walked {
         // Step 5.
@@ -49,7 +51,7 @@ pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
                     &shared.objects,
                     &ep,
                     &mut rec,
-                    shared.settings.followers_only,
+                    shared.settings.locator_without_llm(),
                 )
                 .await
         }
@@ -61,7 +63,10 @@ pub(crate) async fn run(shared: Arc<Shared>, ep: Episode) -> EpisodeRecord {
         rec.end_reason = e.end_reason();
         rec.error = Some(e.to_string());
         // The walk so far is still a trajectory; a locator failure keeps the navigation.
-        if shared.locator.applies(&ep) && rec.pred_obj_id.is_none() {
+        if shared.locator.applies(&ep)
+            && ep.dataset == crate::benchmark::DatasetKind::Reverie
+            && rec.pred_obj_id.is_none()
+        {
             rec.pred_obj_id = Some("-1".into());
         }
     }
@@ -193,6 +198,69 @@ impl<'a> Walk<'a> {
             self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
             // With concatenated guidance the followers get every guidance so far and where
             // this one begins, so that they start it at its own first clause.
+            let (text, start) = if cfg.follower.concat_guidances {
+                let text = guidances.join(" ");
+                let start = text.len() - guidance.len();
+                (text, start)
+            } else {
+                (guidance.clone(), 0)
+            };
+            if !cfg.follower.keep_map {
+                self.visited = vec![self.cur];
+            }
+            let reading = Reading {
+                text: &text,
+                start,
+                kind: TextKind::Guidance,
+                index: guidances.len() - 1,
+                keep_map: cfg.follower.keep_map,
+            };
+            let capped = self.follow(rec, &mut plan, &reading, &guidance, &mut moves).await?;
+            rec.plans.push(plan);
+            if capped {
+                return Ok(EndReason::StepCap);
+            }
+        }
+    }
+
+    /// The oracle planner's walk (`planner.source = "oracle"`): Steps 2 and 4 with the
+    /// guidance written from the ground truth ([`oracle::plan`]); no perception and no
+    /// verification (the guidance is feasible by construction), the same budgets, the same
+    /// Step 4 as FlexVLN's.
+    async fn oracle(&mut self, rec: &mut EpisodeRecord) -> Result<EndReason, Stop> {
+        let cfg = &self.s.settings;
+        self.start()?;
+        let mut moves: Vec<MoveText> = Vec::new();
+        let mut guidances: Vec<String> = Vec::new();
+        loop {
+            if rec.planner_calls >= cfg.planner.max_calls {
+                return Ok(EndReason::PlannerBudget);
+            }
+            rec.planner_calls += 1;
+            let (graph, ep, cur, heading) = (self.graph, self.ep, self.cur, self.heading);
+            let planned = oracle::plan(graph, ep, cur, heading, cfg.follower.max_moves, |from, to, h| {
+                self.describe(from, to, h)
+            })
+            .map_err(|e| Stop::Other(e.to_string()))?;
+            let (direction, guidance, route) = match planned {
+                OraclePlan::Finished => return Ok(EndReason::Finished),
+                OraclePlan::Step {
+                    direction,
+                    guidance,
+                    route,
+                } => (direction, guidance, route),
+            };
+            let mut plan = PlanRecord {
+                thought: format!("oracle: the next {} moves of the route to the goal", route.len() - 1),
+                direction: direction.name().into(),
+                guidance: guidance.clone(),
+                feasible: None,
+                verdict_reason: None,
+                moves: Vec::new(),
+                stopped: false,
+            };
+            guidances.push(guidance.clone());
+            self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
             let (text, start) = if cfg.follower.concat_guidances {
                 let text = guidances.join(" ");
                 let start = text.len() - guidance.len();

@@ -622,7 +622,7 @@ pub(crate) fn write_results(
     scoring: &ScoringContext,
     records: &mut [EpisodeRecord],
     selected: usize,
-    oracle: bool,
+    config: &serde_json::Value,
     out: &Path,
 ) -> Result<serde_json::Value, crate::run::EvalError> {
     let order: HashMap<&str, usize> = scoring
@@ -639,9 +639,9 @@ pub(crate) fn write_results(
         allow_missing: entries.len() < scoring.episodes.len(),
     };
     let mut metrics = score_entries(scoring, &entries, opts, "submission.json")?.to_json();
-    // Results made with ground-truth annotations must say so.
-    if oracle {
-        metrics["perception_objects"] = ORACLE_NOTE.into();
+    // Results made with ground truth or with stand-ins must say so.
+    for (k, v) in labels(config) {
+        metrics[k] = v.into();
     }
     metrics["selection"] = serde_json::json!({
         "selected": selected,
@@ -670,6 +670,38 @@ pub fn submission_entries(records: &[EpisodeRecord]) -> Vec<crate::benchmark::su
     }
     entries
 }
+
+/// The labels `metrics.json` carries for a run's effective configuration (the manifest's
+/// `config`): what its results are made of where that is not the paper's method.
+///
+/// - `perception_objects`: every source but `precomputed` reads REVERIE's ground-truth
+///   objects ([`ORACLE_NOTE`]).
+/// - `verifier_evidence`: the verifier judged text, not the image of the chosen view (every
+///   perception source but `vlm`) ([`TEXT_VERIFIER_NOTE`]).
+/// - `planner_source`: the oracle planner wrote the guidance
+///   ([`crate::agents::flexvln::planner::oracle::ORACLE_PLANNER_NOTE`]).
+pub fn labels(config: &serde_json::Value) -> Vec<(&'static str, &'static str)> {
+    let mut out = Vec::new();
+    if config["perception"]["source"] != "precomputed" {
+        out.push(("perception_objects", ORACLE_NOTE));
+    }
+    let verifies = config["verifier"]["enabled"] != false
+        && config["planner"]["source"] != "oracle"
+        && config["run"]["mode"] != "follower";
+    if verifies && config["perception"]["source"] != "vlm" {
+        out.push(("verifier_evidence", TEXT_VERIFIER_NOTE));
+    }
+    if config["planner"]["source"] == "oracle" {
+        out.push((
+            "planner_source",
+            crate::agents::flexvln::planner::oracle::ORACLE_PLANNER_NOTE,
+        ));
+    }
+    out
+}
+
+/// What `metrics.json` says when the verifier saw text instead of an image.
+pub const TEXT_VERIFIER_NOTE: &str = "the verifier judged the text of the chosen view's ground-truth objects, not its image (the paper's Qwen2-VL sees the image; perception.source = \"vlm\" gives it)";
 
 /// What `metrics.json` says when perception used ground-truth annotations.
 pub const ORACLE_NOTE: &str =
