@@ -1002,6 +1002,7 @@ fn the_rows_say_whether_the_text_is_a_dataset_instruction_or_a_guidance_and_http
         rt.block_on(client.end(episode)).unwrap();
     }
     assert_ne!(stops[0], stops[1], "the model reads the flag");
+}
 
 #[ignore = "needs the shared data, ONNX Runtime and MiniLM: run scripts/test.sh"]
 #[test]
