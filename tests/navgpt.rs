@@ -749,7 +749,7 @@ fn merge_refuses_mixing_agents_and_the_report_shows_them_side_by_side() {
     )
     .unwrap();
     let runs = [toy.dir.path().join("navgpt"), toy.dir.path().join("flexvln")];
-    let e = flexvln::run::merge::merge(&root, &runs, &toy.dir.path().join("merged"))
+    let e = flexvln::run::merge::merge(&root, &runs, &toy.dir.path().join("merged"), false)
         .unwrap_err()
         .to_string();
     assert!(e.contains("agent `flexvln`") && e.contains("ran `navgpt`"), "{e}");
@@ -817,6 +817,8 @@ fn a_sweep_runs_both_agents_in_one_session_and_lists_each_runs_agent() {
         shard: None,
         progress: false,
         base: None,
+        prompts_dir: None,
+        data_dir: None,
     };
     let (_, rows) = flexvln::run::sweep::plan(&root, &opts).unwrap();
     assert_eq!(
