@@ -287,7 +287,8 @@ fn setup_mistakes_fail_before_the_run_directory_exists_and_the_same_out_then_wor
     let prompts = dir.path().join("prompts");
     copy_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("prompts"), &prompts);
     std::fs::remove_file(prompts.join("verifier/user.txt")).unwrap();
-    let cases: Vec<(&str, String, String, Vec<(&str, &str)>, Vec<&str>)> = vec![
+    type Case<'a> = (&'a str, String, String, Vec<(&'a str, &'a str)>, Vec<&'a str>);
+    let cases: Vec<Case> = vec![
         (
             "closed.toml",
             closed.clone(),

@@ -562,7 +562,9 @@ pub fn agent_table(runs: &[RunSummary]) -> Table {
         col("Cost / episode ($)", Align::Right),
         col("Episode time (s)", Align::Right),
     ];
-    let mut groups: Vec<((String, DatasetKind, String), Vec<&RunSummary>)> = Vec::new();
+    // (agent, dataset, split) and its runs, in first-seen order.
+    type Group<'r> = ((String, DatasetKind, String), Vec<&'r RunSummary>);
+    let mut groups: Vec<Group> = Vec::new();
     for r in runs {
         let key = (r.agent.clone(), r.dataset, r.split.clone());
         match groups.iter_mut().find(|(k, _)| *k == key) {

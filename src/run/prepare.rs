@@ -563,7 +563,9 @@ fn resume_records(
 }
 
 /// The rest of [`prepare`], once the manifest is written: followers' world, ledger, logs.
-#[allow(clippy::too_many_arguments)]
+// The directory comes back with the error so that the caller abandons it (a fresh one is
+// removed); an error is rare and returned once, so its size does not matter.
+#[allow(clippy::too_many_arguments, clippy::result_large_err)]
 fn finish_prepare(
     shared: &mut SharedData,
     opts: &EvalOptions,

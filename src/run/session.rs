@@ -313,8 +313,8 @@ async fn drive(
                 .map(move |e| (i, e))
         })
         .collect();
-    let starts: Vec<(Arc<dyn Agent>, Arc<Mutex<Option<StopCause>>>)> =
-        live.iter().map(|l| (l.agent.clone(), l.stopped.clone())).collect();
+    type Start = (Arc<dyn Agent>, Arc<Mutex<Option<StopCause>>>);
+    let starts: Vec<Start> = live.iter().map(|l| (l.agent.clone(), l.stopped.clone())).collect();
     let mut stream = futures::stream::iter(items)
         .map(|(i, ep)| {
             let (agent, run_stopped) = starts[i].clone();

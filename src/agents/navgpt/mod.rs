@@ -15,7 +15,7 @@
 //!   the strict parser that refuses a viewpoint that is not navigable.
 //! - [`summary`]: the history summariser role (`navgpt_summary`), or its template.
 //! - [`scripted`]: rule-based replies to these prompts (the mock server's `--flexvln`).
-//! - [`config`]: `[navgpt]`.
+//! - [`config`]: the experiment's `navgpt` table.
 //! - prompts: `prompts/navgpt/` (hashed into the manifest and the cache key like every
 //!   prompt).
 //!

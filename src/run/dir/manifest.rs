@@ -158,7 +158,7 @@ impl Manifest {
             self.config_sha256 != other.config_sha256
         } else {
             // Manifests written before the hash covered the effective experiment.
-            config_differences(&self.config, &other.config).len() > 0
+            !config_differences(&self.config, &other.config).is_empty()
         };
         if config_differs {
             let keys = config_differences(&self.config, &other.config);
