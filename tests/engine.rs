@@ -241,17 +241,7 @@ fn llama_server_constrains_replies_to_each_roles_schema() {
     let dir = tempfile::tempdir().unwrap();
     let engine = Arc::new(LocalEngine::start("smol", &m, dir.path()).unwrap());
     let p = PromptSet::load(&PromptSet::default_dir()).unwrap();
-    let principle: Vec<&str> = flexvln::agents::flexvln::planner::PRINCIPLE
-        .iter()
-        .map(|n| {
-            if *n == "planner/output_requirements" {
-                "planner/output_requirements_json"
-            } else {
-                n
-            }
-        })
-        .collect();
-    let planner_system = p.join(&principle).unwrap();
+    let (planner_system, _) = flexvln::agents::flexvln::planner::system_prompt(&Default::default(), &p, true).unwrap();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()

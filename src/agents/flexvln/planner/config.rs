@@ -6,7 +6,7 @@
 //! max_reasks = 2
 //! history = "trajectory2"     # trajectory2 | trajectory1 | none
 //! include_guidances = false   # also list the previous guidances
-//! action_space = true         # false: the "w/o action space" ablation
+//! action_space = true         # false: the "w/o action space" ablation (the prompt lists no action phrases, the parser checks none)
 //! ```
 
 use serde::{Deserialize, Serialize};
@@ -28,6 +28,17 @@ pub enum HistoryMode {
     Trajectory2,
     Trajectory1,
     None,
+}
+
+impl HistoryMode {
+    /// The name in experiment files (and in `prompts/planner/history_<name>.txt`).
+    pub fn name(self) -> &'static str {
+        match self {
+            HistoryMode::Trajectory2 => "trajectory2",
+            HistoryMode::Trajectory1 => "trajectory1",
+            HistoryMode::None => "none",
+        }
+    }
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]

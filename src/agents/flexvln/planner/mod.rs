@@ -61,19 +61,8 @@ pub struct PlanInput<'a> {
 
 impl Planner {
     pub fn new(cfg: &PlannerConfig, prompts: &PromptSet, structured: bool) -> Result<Planner, PromptError> {
-        // The six parts; structured mode asks for JSON in the output requirements.
-        let principle: Vec<String> = PRINCIPLE
-            .iter()
-            .map(|n| {
-                if *n == "planner/output_requirements" {
-                    variant(structured, n)
-                } else {
-                    n.to_string()
-                }
-            })
-            .collect();
-        let mut names: Vec<&str> = principle.iter().map(String::as_str).collect();
-        let system = prompts.join(&names)?;
+        let (system, names) = system_prompt(cfg, prompts, structured)?;
+        let mut names: Vec<&str> = names.iter().map(String::as_str).collect();
         names.push("planner/user");
         Ok(Planner {
             system,
@@ -84,6 +73,57 @@ impl Planner {
             max_reasks: cfg.max_reasks,
         })
     }
+}
+
+/// The six-part system principle of a planner configuration, and the prompt files it was
+/// assembled from (for the prompt hash). Each part describes the variant that runs:
+///
+/// - input definitions: the Navigation History's format, from `planner/history_<mode>` and,
+///   with `include_guidances`, `planner/history_guidances`;
+/// - output requirements and constraints: with `action_space = false` (the "w/o action
+///   space" ablation, Table IV iv) the `_free` files, which do not list the action phrases;
+/// - output requirements in structured mode: the `_json` variant.
+pub fn system_prompt(
+    cfg: &PlannerConfig,
+    prompts: &PromptSet,
+    structured: bool,
+) -> Result<(String, Vec<String>), PromptError> {
+    let free = |name: &str| {
+        if cfg.action_space {
+            name.to_string()
+        } else {
+            format!("{name}_free")
+        }
+    };
+    let mut history_parts = vec![format!("planner/history_{}", cfg.history.name())];
+    if cfg.include_guidances {
+        history_parts.push("planner/history_guidances".into());
+    }
+    let history_text = history_parts
+        .iter()
+        .map(|n| prompts.get(n).map(|p| p.text.trim().to_string()))
+        .collect::<Result<Vec<_>, _>>()?
+        .join(" ");
+    let mut names = Vec::new();
+    let mut parts = Vec::new();
+    for part in PRINCIPLE {
+        let name = match part {
+            "planner/output_requirements" => variant(structured, &free(part)),
+            "planner/constraints" => free(part),
+            _ => part.to_string(),
+        };
+        let text = if part == "planner/input_definitions" {
+            prompts.render(&name, &[("history", &history_text)])?
+        } else {
+            prompts.get(&name)?.text.clone()
+        };
+        parts.push(text.trim_end().to_string());
+        names.push(name);
+        if part == "planner/input_definitions" {
+            names.extend(history_parts.iter().cloned());
+        }
+    }
+    Ok((parts.join("\n\n"), names))
 }
 
 impl Role for Planner {

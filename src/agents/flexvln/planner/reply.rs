@@ -80,8 +80,8 @@ pub const MAX_STEPS: usize = 3;
 
 /// The reply schema of structured mode (see the module docs).
 pub fn schema(action_space: bool) -> ReplySchema {
-    // The ablation keeps the shape (and the prompt) and drops only the constraint, as the
-    // free-text ablation keeps the prompt and drops only the check.
+    // The ablation keeps the shape and drops the constraint, as the free-text ablation drops
+    // the check; its prompt lists no action phrases either (`planner::system_prompt`).
     let action = if action_space {
         structured::one_of(ACTION_SPACE)
     } else {
