@@ -123,6 +123,93 @@ fn observations_group_annotated_objects_into_the_four_views() {
 }
 
 #[test]
+fn scenes_name_the_rooms_of_the_house_regions_here_and_ahead() {
+    use flexvln::agents::flexvln::followers::world::RegionIndex;
+    use flexvln::agents::flexvln::perception::scenes::{room_of, Scenes};
+    use flexvln::benchmark::objects::ObjectIndex;
+    use std::collections::HashMap;
+    use std::sync::Arc;
+
+    // The rule: the first room whose defining objects occur, else a hallway.
+    assert_eq!(room_of(["bed", "toilet", "sofa"]), "a bathroom");
+    assert_eq!(room_of(["sofa", "bed"]), "a bedroom");
+    assert_eq!(room_of(["lamp", "kitchen cabinet"]), "a kitchen");
+    assert_eq!(room_of(["sofa", "lamp"]), "a living room");
+    assert_eq!(room_of(["lamp", "picture"]), "a hallway");
+    assert_eq!(room_of([]), "a hallway");
+
+    let dir = tempfile::tempdir().unwrap();
+    let g = Arc::new(NavGraph::load("toy", &toy_scan(dir.path())).unwrap());
+    crate::support::toy_regions(dir.path());
+    let bboxes = dir.path().join("BBoxes.json");
+    std::fs::write(
+        &bboxes,
+        r#"{"toy_b": {"1": {"name": "bed", "visible_pos": [15], "bbox2d": []}},
+            "toy_c": {"2": {"name": "sofa", "visible_pos": [12], "bbox2d": []}},
+            "toy_d": {"3": {"name": "toilet", "visible_pos": [], "bbox2d": []}}}"#,
+    )
+    .unwrap();
+    let objects = ObjectIndex::load(&bboxes).unwrap();
+    let regions = RegionIndex::load(&flexvln::datadir::DataRoot::at(dir.path())).unwrap();
+    let graphs = HashMap::from([("toy".to_string(), g.clone())]);
+    let scenes = Scenes::build(&graphs, &objects, &regions);
+    let ix = |v: &str| g.ix(v).unwrap();
+    // a shares region 0 with b and its bed; c's region has the sofa; d is a region of its own
+    // whose only object is not visible.
+    assert_eq!(scenes.room(&g, ix("a")), "a bedroom");
+    assert_eq!(scenes.room(&g, ix("c")), "a living room");
+    assert_eq!(scenes.room(&g, ix("d")), "a hallway");
+    // At a facing north: c (37°) is ahead in another region, b (90°) to the right in the same.
+    assert_eq!(
+        scenes.view(&g, ix("a"), 0.0, Sector::Front),
+        "a bedroom, a living room ahead"
+    );
+    assert_eq!(scenes.view(&g, ix("a"), 0.0, Sector::Right), "a bedroom");
+    assert_eq!(scenes.view(&g, ix("a"), 0.0, Sector::Back), "a bedroom");
+    // At c: d ahead; behind, b (4 m) is nearer than a (5 m).
+    assert_eq!(
+        scenes.view(&g, ix("c"), 0.0, Sector::Front),
+        "a living room, a hallway ahead"
+    );
+    assert_eq!(
+        scenes.view(&g, ix("c"), 0.0, Sector::Back),
+        "a living room, a bedroom ahead"
+    );
+    assert_eq!(
+        scenes.view(&g, ix("c"), PI, Sector::Front),
+        "a living room, a bedroom ahead",
+        "turning around puts b ahead"
+    );
+    // In the observation text: `{Orientation}: {Scene description}. Objects in 3m: …`.
+    let mut o = observation::from_annotations(&g, ix("a"), 0.0, objects.objects_at("toy", "a"), None);
+    for v in &mut o.views {
+        v.scene = Some(scenes.view(&g, ix("a"), 0.0, v.sector));
+    }
+    assert_eq!(
+        o.view_text(Sector::Front),
+        "Front: a bedroom, a living room ahead. Objects in 3m: none."
+    );
+    // The moves' `facing toward {scene}` is the next viewpoint's Front scene on arrival.
+    let sofa = vec!["sofa".to_string()];
+    let scene = scenes.view(&g, ix("c"), g.heading(ix("a"), ix("c")), Sector::Front);
+    let m = describe::describe(
+        &g,
+        ix("a"),
+        ix("c"),
+        0.0,
+        &Surroundings {
+            objects: &sofa,
+            scene: Some(&scene),
+        },
+        &mut rand_chacha::ChaCha8Rng::seed_from_u64(1),
+    );
+    assert_eq!(
+        m.text,
+        "Turn right to the sofa, facing toward a living room, a hallway ahead"
+    );
+}
+
+#[test]
 fn moves_are_described_with_the_papers_phrases() {
     let dir = tempfile::tempdir().unwrap();
     let g = NavGraph::load("toy", &toy_scan(dir.path())).unwrap();
@@ -136,7 +223,7 @@ fn moves_are_described_with_the_papers_phrases() {
         0.0,
         &Surroundings {
             objects: &lamp,
-            position: Some("a kitchen"),
+            scene: Some("a kitchen"),
         },
         &mut rng,
     );
@@ -150,7 +237,7 @@ fn moves_are_described_with_the_papers_phrases() {
         PI / 2.0,
         &Surroundings {
             objects: &[],
-            position: None,
+            scene: None,
         },
         &mut rng,
     );
@@ -162,7 +249,7 @@ fn moves_are_described_with_the_papers_phrases() {
         0.0,
         &Surroundings {
             objects: &lamp,
-            position: None,
+            scene: None,
         },
         &mut rng,
     );
@@ -177,7 +264,7 @@ fn moves_are_described_with_the_papers_phrases() {
             0.6,
             &Surroundings {
                 objects: &many,
-                position: None,
+                scene: None,
             },
             &mut rand_chacha::ChaCha8Rng::seed_from_u64(seed),
         )
@@ -186,6 +273,91 @@ fn moves_are_described_with_the_papers_phrases() {
     assert_eq!(pick(5), pick(5));
     assert!(pick(5).starts_with("Go forward to the "), "{}", pick(5));
     assert!(pick(5).ends_with(", facing toward the area with the chair and the table"));
+}
+
+#[test]
+fn the_planner_prompt_describes_the_variant_that_runs() {
+    use flexvln::agents::flexvln::planner::{system_prompt, HistoryMode, PlannerConfig};
+    let set = PromptSet::load(&PromptSet::default_dir()).unwrap();
+    let prompt = |history, include_guidances, action_space, structured| {
+        let cfg = PlannerConfig {
+            history,
+            include_guidances,
+            action_space,
+            ..Default::default()
+        };
+        let (system, names) = system_prompt(&cfg, &set, structured).unwrap();
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        (system, set.hash_of(&names).unwrap())
+    };
+    let phrases = "go downstairs, go upstairs, go forward, go through, go past, turn around";
+    let (paper, paper_hash) = prompt(HistoryMode::Trajectory2, false, true, false);
+    assert!(
+        paper.contains("facing toward {scene}") && !paper.contains("{history}"),
+        "{paper}"
+    );
+    assert!(paper.contains(phrases) && paper.contains("Use only the action phrases listed."));
+    assert!(!paper.contains("Guidance {n}"));
+    // "w/o action space" (Table IV iv): neither the output requirements nor the constraints
+    // list or mention the action phrases, in free text and in JSON.
+    for structured in [false, true] {
+        let (free, free_hash) = prompt(HistoryMode::Trajectory2, false, false, structured);
+        assert!(
+            !free.contains("go downstairs") && !free.contains("action phrase"),
+            "{free}"
+        );
+        assert!(free.contains("Guidance") && free.contains("Finished"));
+        assert_ne!(free_hash, paper_hash);
+    }
+    let (_, json_hash) = prompt(HistoryMode::Trajectory2, false, true, true);
+    // Each history variant describes its own format.
+    let (t1, t1_hash) = prompt(HistoryMode::Trajectory1, false, true, false);
+    assert!(
+        t1.contains("Turn {angle} degrees. Move {distance} meters.") && !t1.contains("facing toward"),
+        "{t1}"
+    );
+    let (none, none_hash) = prompt(HistoryMode::None, false, true, false);
+    assert!(
+        none.contains("moves are not listed") && !none.contains("facing toward") && !none.contains("Turn {angle}"),
+        "{none}"
+    );
+    let (with_g, with_g_hash) = prompt(HistoryMode::None, true, true, false);
+    assert!(with_g.contains("moves are not listed") && with_g.contains("\"Guidance {n}: {guidance}\""));
+    let (t2g, t2g_hash) = prompt(HistoryMode::Trajectory2, true, true, false);
+    assert!(t2g.contains("facing toward {scene}") && t2g.contains("Guidance {n}"));
+    let hashes: std::collections::BTreeSet<_> =
+        [&paper_hash, &json_hash, &t1_hash, &none_hash, &with_g_hash, &t2g_hash].into();
+    assert_eq!(hashes.len(), 6, "every variant has its own prompt hash");
+    // The history the planner then gets reads as its definition says.
+    assert_eq!(planner::history(HistoryMode::None, false, &[], &[]), "(none)");
+    assert_eq!(
+        planner::history(HistoryMode::None, true, &[], &["Go forward.".into()]),
+        "Guidance 1: Go forward."
+    );
+}
+
+#[test]
+fn equally_similar_objects_go_to_the_most_visible_or_the_first_in_the_file() {
+    use flexvln::agents::flexvln::locator::{choose, TieBreak};
+    let objects = [
+        obj("1", "chair", &[12]),
+        obj("2", "table", &[12, 13, 14, 15]),
+        obj("3", "chair", &[12, 13, 14]),
+        obj("4", "chair", &[1, 2, 3]),
+    ];
+    // Ranked best first; the three chairs have the same similarity (the same name).
+    let ranked = [(0, 0.9), (2, 0.9), (3, 0.9), (1, 0.4)];
+    assert_eq!(
+        choose(&objects, &ranked, TieBreak::MostViews),
+        2,
+        "chair 3: three views, first in the file"
+    );
+    assert_eq!(choose(&objects, &ranked, TieBreak::FileOrder), 0);
+    // No tie: the best wins whatever the rule.
+    let ranked = [(1, 0.95), (2, 0.9)];
+    assert_eq!(choose(&objects, &ranked, TieBreak::MostViews), 1);
+    assert_eq!(choose(&objects, &ranked, TieBreak::FileOrder), 1);
+    assert_eq!(choose(&objects, &[], TieBreak::MostViews), 0);
 }
 
 #[test]
@@ -282,7 +454,7 @@ fn verdicts_choices_and_targets_parse() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let none = Surroundings {
         objects: &[],
-        position: None,
+        scene: None,
     };
     let a = g.ix("a").unwrap();
     let cands: Vec<_> = g

@@ -412,7 +412,7 @@ async fn each_model_actor_is_restarted_after_a_crash() {
     let g = Arc::new(NavGraph::load("toy", &crate::support::toy_scan(dir.path())).unwrap());
     let graphs = Arc::new(HashMap::from([("toy".to_string(), g.clone())]));
     let objects = Arc::new(ObjectIndex::default());
-    let perception = PerceptionActor::start_supervised(graphs.clone(), objects.clone(), None);
+    let perception = PerceptionActor::start_supervised(graphs.clone(), objects.clone(), None, None);
     let a = g.ix("a").unwrap();
     let ask = || Perceive {
         scan: "toy".into(),
@@ -496,6 +496,7 @@ fn a_run_survives_every_model_actor_crashing_mid_run() {
 fn toy_vlm_root(dir: &Path) -> (PathBuf, PathBuf) {
     let data = dir.join("data");
     crate::support::toy_scan(&data);
+    crate::support::toy_regions(&data);
     std::fs::create_dir_all(data.join("reverie")).unwrap();
     std::fs::write(
         data.join("reverie/BBoxes.json"),
@@ -521,6 +522,144 @@ fn toy_vlm_root(dir: &Path) -> (PathBuf, PathBuf) {
         }
     }
     (data, images)
+}
+
+/// The toy scan's data root with two episodes that both start at a (split `toy`), the house
+/// regions and the objects.
+fn toy_root(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    crate::support::toy_scan(&data);
+    crate::support::toy_regions(&data);
+    std::fs::create_dir_all(data.join("reverie")).unwrap();
+    std::fs::write(
+        data.join("reverie/BBoxes.json"),
+        r#"{"toy_c": {"7": {"name": "sofa", "visible_pos": [12], "bbox2d": [[0,0,1,1]]}}, "toy_b": {"8": {"name": "bed", "visible_pos": [15], "bbox2d": [[0,0,1,1]]}}}"#,
+    )
+    .unwrap();
+    std::fs::write(
+        data.join("reverie/REVERIE_toy.json"),
+        r#"[{"id": "1_7", "scan": "toy", "path": ["a", "c"], "heading": 0.0, "objId": 7, "instructions": ["Find the sofa"]},
+            {"id": "2_7", "scan": "toy", "path": ["a", "c"], "heading": 0.0, "objId": 7, "instructions": ["Look for the sofa"]}]"#,
+    )
+    .unwrap();
+    data
+}
+
+#[test]
+fn scenes_come_from_the_house_regions_and_a_move_reads_the_same_whatever_ran_before() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = toy_root(dir.path());
+    let extra = "[locator]\nranker = \"none\"\n\
+         [follower]\nmodels = [\"builtin:keyword-direction\", \"builtin:keyword-objects\", \"builtin:keyword-map\"]\n";
+    // The planner requests of episode 2_7: after 1_7 in the same run, and alone.
+    let planner_of_2 = |episodes: Option<Vec<String>>, name: &str| {
+        let server = MockServer::spawn(MockConfig {
+            responder: Responder::from_fn(polite),
+            ..Default::default()
+        })
+        .unwrap();
+        let config = write_config(dir.path(), &server.base_url(), extra);
+        let text = std::fs::read_to_string(&config)
+            .unwrap()
+            .replace("split = \"val_unseen\"", "split = \"toy\"");
+        std::fs::write(&config, text).unwrap();
+        let out = dir.path().join(name);
+        let s = eval(
+            &DataRoot::at(&data),
+            &EvalOptions {
+                config,
+                out: out.clone(),
+                episodes,
+                concurrency: Some(1),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert!(s.end_reasons.get("finished").is_some(), "{:?}", s.end_reasons);
+        let m: Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+        assert!(
+            m["perception_scenes"]
+                .as_str()
+                .is_some_and(|n| n.contains("house regions")),
+            "metrics.json labels the ground-truth scenes: {m}"
+        );
+        server
+            .requests()
+            .into_iter()
+            .filter(|r| role(&r.body) == "planner" && text_of(&r.body, 1).contains("Look for the sofa"))
+            .map(|r| text_of(&r.body, 1))
+            .collect::<Vec<_>>()
+    };
+    let after = planner_of_2(None, "both");
+    let alone = planner_of_2(Some(vec!["2_7_0".into()]), "alone");
+    assert_eq!(after.len(), 2, "{after:?}");
+    // Every view carries its scene; the start is in the bedroom's region, c ahead is the
+    // living room.
+    assert!(
+        after[0].contains("Front: a bedroom, a living room ahead. Objects in 3m: none."),
+        "{}",
+        after[0]
+    );
+    assert!(after[1].contains(", facing toward a living room"), "{}", after[1]);
+    assert_eq!(after, alone, "what 1_7 perceived before does not change 2_7's prompts");
+}
+
+#[test]
+fn the_loop_follows_the_paper_no_turn_to_the_direction_no_extra_step_cap_unless_configured() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = toy_root(dir.path());
+    // A planner that never finishes and always points Right.
+    let restless = |body: &Value| match role(body) {
+        "planner" => "Thought: keep going.\nDirection: Right\nGuidance: Go forward.".into(),
+        _ => polite(body),
+    };
+    // `run_keys` go into [run], `follower_keys` into [follower].
+    let walk = |run_keys: &str, follower_keys: &str, name: &str| {
+        let server = MockServer::spawn(MockConfig {
+            responder: Responder::from_fn(restless),
+            ..Default::default()
+        })
+        .unwrap();
+        let extra = format!(
+            "{run_keys}[locator]\nranker = \"none\"\n[verifier]\nenabled = false\n\
+             [follower]\nmodels = [\"builtin:keyword-direction\", \"builtin:keyword-direction\", \"builtin:keyword-direction\"]\n{follower_keys}"
+        );
+        let config = write_config(dir.path(), &server.base_url(), &extra);
+        let text = std::fs::read_to_string(&config)
+            .unwrap()
+            .replace("split = \"val_unseen\"", "split = \"toy\"");
+        std::fs::write(&config, text).unwrap();
+        let out = dir.path().join(name);
+        eval(
+            &DataRoot::at(&data),
+            &EvalOptions {
+                config,
+                out: out.clone(),
+                episodes: Some(vec!["1_7_0".into()]),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        records(&out).remove(0)
+    };
+    // The paper: the Direction picks the verifier's view only; the followers start facing
+    // where the agent faced (north), so "go forward" leads to c (37°), not b (90°, Right).
+    let paper = walk("", "", "paper");
+    assert_eq!(paper.plans[0].direction, "right");
+    assert_eq!(paper.trajectory[1].viewpoint, "c", "{:?}", paper.plans[0].moves);
+    assert_eq!(paper.end_reason.as_str(), "planner_budget");
+    assert!(
+        paper.trajectory.len() - 1 > 30,
+        "only the budgets end the walk, not the old 30-move cap: {} moves",
+        paper.trajectory.len() - 1
+    );
+    // `follower.face_direction = true` (before issue 15) turns to the Right first: b ahead.
+    let facing = walk("", "face_direction = true\n", "facing");
+    assert_eq!(facing.trajectory[1].viewpoint, "b", "{:?}", facing.plans[0].moves);
+    // `run.max_steps` still caps when set.
+    let capped = walk("max_steps = 3\n", "", "capped");
+    assert_eq!(capped.end_reason.as_str(), "step_cap");
+    assert_eq!(capped.trajectory.len(), 4, "the start and three moves");
 }
 
 /// Answers the vlm rounds; the rest as `polite`.

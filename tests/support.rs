@@ -146,3 +146,16 @@ pub fn toy_scan(dir: &Path) -> PathBuf {
         &[("a", "b"), ("b", "c"), ("c", "a"), ("c", "d"), ("x", "a"), ("c", "x")],
     )
 }
+
+/// CVDN's house-region files for the toy scan under `<data>/mp3d_meta/cvdn_resources/`:
+/// region 0 holds a and b, region 1 holds c; d and e are in no region.
+pub fn toy_regions(data: &Path) {
+    let dir = data.join("mp3d_meta/cvdn_resources");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(
+        dir.join("house_region_to_panorama.json"),
+        r#"{"toy": {"0": ["a", "b"], "1": ["c"]}}"#,
+    )
+    .unwrap();
+    std::fs::write(dir.join("house_obj_regions.json"), r#"{"toy": {"sofa": ["1"]}}"#).unwrap();
+}

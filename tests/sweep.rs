@@ -359,7 +359,7 @@ fn a_sweep_killed_with_sigkill_resumes_with_every_episode_of_every_run_exactly_o
     let o = cli(&["sweep", "--resume", out.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(
-        stderr(&o).contains("run `base`: run.max_steps: 30 -> 12"),
+        stderr(&o).contains("run `base`: run.max_steps: (unset) -> 12"),
         "{}",
         stderr(&o)
     );

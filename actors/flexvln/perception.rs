@@ -11,6 +11,7 @@ use std::sync::Arc;
 use crate::actors::supervision::{guarded, supervised_basics, ModelError};
 use crate::agents::flexvln::perception::annotations::{self, Observation};
 use crate::agents::flexvln::perception::precomputed::PrecomputedObservations;
+use crate::agents::flexvln::perception::scenes::Scenes;
 use crate::benchmark::objects::ObjectIndex;
 use crate::env::{NavGraph, NodeIx};
 
@@ -18,6 +19,8 @@ pub struct PerceptionActor {
     graphs: Arc<HashMap<String, Arc<NavGraph>>>,
     objects: Arc<ObjectIndex>,
     precomputed: Option<Arc<PrecomputedObservations>>,
+    /// The views' scenes of the `annotations` source, when the experiment has them.
+    scenes: Option<Arc<Scenes>>,
     restarts: u32,
 }
 
@@ -26,11 +29,13 @@ impl PerceptionActor {
         graphs: Arc<HashMap<String, Arc<NavGraph>>>,
         objects: Arc<ObjectIndex>,
         precomputed: Option<Arc<PrecomputedObservations>>,
+        scenes: Option<Arc<Scenes>>,
     ) -> Addr<PerceptionActor> {
         Supervisor::start(move |_| PerceptionActor {
             graphs,
             objects,
             precomputed,
+            scenes,
             restarts: 0,
         })
     }
@@ -62,19 +67,28 @@ impl Handler<Perceive> for PerceptionActor {
     type Result = Result<Observation, ModelError>;
     fn handle(&mut self, m: Perceive, ctx: &mut Self::Context) -> Self::Result {
         let (graphs, objects, pre) = (self.graphs.clone(), self.objects.clone(), self.precomputed.clone());
+        let scenes = self.scenes.clone();
         guarded("perception", ctx, move || {
             let g = graphs
                 .get(&m.scan)
                 .ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
             match &pre {
                 Some(p) => p.get(g, m.viewpoint, m.heading).map_err(ModelError::Failed),
-                None => Ok(annotations::from_annotations(
-                    g,
-                    m.viewpoint,
-                    m.heading,
-                    objects.objects_at(&m.scan, g.id(m.viewpoint)),
-                    None,
-                )),
+                None => {
+                    let mut obs = annotations::from_annotations(
+                        g,
+                        m.viewpoint,
+                        m.heading,
+                        objects.objects_at(&m.scan, g.id(m.viewpoint)),
+                        None,
+                    );
+                    if let Some(s) = &scenes {
+                        for v in &mut obs.views {
+                            v.scene = Some(s.view(g, m.viewpoint, m.heading, v.sector));
+                        }
+                    }
+                    Ok(obs)
+                }
             }
         })
     }

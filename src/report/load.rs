@@ -39,6 +39,8 @@ pub struct RunManifest {
     pub git_revision: Option<String>,
     /// `config.perception.source`: `annotations`, `precomputed` or `vlm`.
     pub perception_source: String,
+    /// Whether the run's prompts carried the house regions' scenes (ground truth).
+    pub scenes: bool,
     /// Role → (model key, provider model name), from `config.llm.roles` and `models`.
     pub roles: BTreeMap<String, (String, String)>,
     /// `(index, count)` of a shard.
@@ -165,6 +167,7 @@ impl RunManifest {
                 .unwrap_or(0),
             git_revision: m.get("git_revision").and_then(Value::as_str).map(str::to_string),
             perception_source,
+            scenes: crate::run::config_uses_scenes(&Value::Object(config.clone())),
             roles,
             shard,
             merged_from: m

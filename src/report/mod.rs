@@ -37,7 +37,7 @@ use crate::benchmark::stats::CiOptions;
 use crate::benchmark::DatasetKind;
 use crate::datadir::DataRoot;
 use crate::llm::LedgerSummary;
-use crate::run::{submission_entries, EvalError, ORACLE_NOTE};
+use crate::run::{submission_entries, EvalError, ORACLE_NOTE, SCENES_NOTE};
 use load::RunFiles;
 use tables::{RunStatus, RunSummary, Table};
 
@@ -309,7 +309,7 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         .collect();
     let mut notes = f.notes.clone();
     let metrics_path = f.dir.join("metrics.json");
-    let (metrics, oracle_note, reconstructed) = match &f.metrics {
+    let (metrics, oracle_note, scene_note, reconstructed) = match &f.metrics {
         Some(m) => {
             let mut values = BTreeMap::new();
             for key in kind.metric_keys() {
@@ -342,9 +342,11 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
                 }
             }
             let oracle = m.get("perception_objects").and_then(|v| v.as_str()).map(str::to_string);
+            let scenes = m.get("perception_scenes").and_then(|v| v.as_str()).map(str::to_string);
             (
                 values,
                 oracle,
+                scenes,
                 m.get("reconstructed").and_then(|v| v.as_bool()).unwrap_or(false) || scored.reconstructed,
             )
         }
@@ -352,6 +354,7 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         None => (
             recomputed,
             (f.manifest.perception_source != "precomputed").then(|| ORACLE_NOTE.to_string()),
+            f.manifest.scenes.then(|| SCENES_NOTE.to_string()),
             scored.reconstructed,
         ),
     };
@@ -387,6 +390,7 @@ fn analyse(mut f: RunFiles, ctx: &ScoringContext, opts: &ReportOptions) -> Resul
         llm: llm_label(&f.manifest.roles),
         perception: f.manifest.perception_source.clone(),
         oracle_note,
+        scene_note,
         dataset: kind,
         split: f.manifest.split.clone(),
         reconstructed,

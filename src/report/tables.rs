@@ -237,6 +237,8 @@ pub struct RunSummary {
     pub perception: String,
     /// What `metrics.json` says about the objects perception used (the oracle note).
     pub oracle_note: Option<String>,
+    /// What `metrics.json` says about the scene descriptions (ground truth from the regions).
+    pub scene_note: Option<String>,
     pub dataset: DatasetKind,
     pub split: String,
     /// CVDN-target, rebuilt by flexvln.
@@ -379,17 +381,23 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             }
             let mut notes = Vec::new();
             let mut oracle_notes: BTreeSet<&str> = BTreeSet::new();
+            let mut scene_notes: BTreeSet<&str> = BTreeSet::new();
             let mut ci_notes: Vec<String> = Vec::new();
             let mut ci_level = None;
             let rows = group
                 .iter()
                 .flat_map(|r| {
-                    let perception = match &r.oracle_note {
-                        Some(n) => {
-                            oracle_notes.insert(n);
-                            format!("{} (oracle objects){ORACLE_MARK}", r.perception)
-                        }
-                        None => r.perception.clone(),
+                    let oracle = r.oracle_note.as_deref().inspect(|n| {
+                        oracle_notes.insert(n);
+                    });
+                    let scenes = r.scene_note.as_deref().inspect(|n| {
+                        scene_notes.insert(n);
+                    });
+                    let perception = match (oracle, scenes) {
+                        (Some(_), Some(_)) => format!("{} (oracle objects, scenes){ORACLE_MARK}", r.perception),
+                        (Some(_), None) => format!("{} (oracle objects){ORACLE_MARK}", r.perception),
+                        (None, Some(_)) => format!("{} (oracle scenes){ORACLE_MARK}", r.perception),
+                        (None, None) => r.perception.clone(),
                     };
                     let mut row = vec![r.name.clone(), r.config.clone(), r.llm.clone(), perception, episodes_cell(r)];
                     for (_, cols) in &spec {
@@ -422,6 +430,9 @@ pub fn metric_tables(runs: &[RunSummary]) -> Vec<Table> {
             notes.extend(ci_notes);
             for n in oracle_notes {
                 notes.push(format!("{ORACLE_MARK} Objects from {n}: not comparable with the paper's detector-based results."));
+            }
+            for n in scene_notes {
+                notes.push(format!("{ORACLE_MARK} Scenes: {n}."));
             }
             if group.iter().any(|r| r.status == RunStatus::Partial) {
                 notes.push("partial: the run has no metrics.json of its own yet (in progress or interrupted); its metrics are recomputed from the episodes recorded so far, per episode.".into());
@@ -741,6 +752,7 @@ mod tests {
             llm: "gpt-4o-mini".into(),
             perception: "annotations".into(),
             oracle_note: None,
+            scene_note: None,
             dataset: kind,
             split: "val_unseen".into(),
             reconstructed: false,
@@ -813,6 +825,17 @@ mod tests {
             t.notes
         );
         assert!(t.notes.iter().any(|n| n.starts_with("partial:")));
+        // Scenes from the house regions are ground truth too, and say so.
+        let mut c = run("c", DatasetKind::Reverie, &[("sr", 1.0)]);
+        c.oracle_note = Some("ground-truth objects (an oracle)".into());
+        c.scene_note = Some("scenes from the house regions".into());
+        let tc = &metric_tables(&[c])[0];
+        assert_eq!(tc.rows[0][3], "annotations (oracle objects, scenes)†");
+        assert!(
+            tc.notes.iter().any(|n| n == "† Scenes: scenes from the house regions."),
+            "{:?}",
+            tc.notes
+        );
         let md = t.markdown();
         let lines: Vec<&str> = md.lines().collect();
         assert_eq!(lines[0], "### REVERIE val_unseen");

@@ -12,7 +12,7 @@
 //! dataset = "reverie"         # reverie | r2r | cvdn | soon
 //! split = "val_unseen"
 //! concurrency = 64            # episodes in flight
-//! max_steps = 30              # global cap on moves per episode
+//! # max_steps = 30            # an extra cap on moves per episode; unset: none beyond the budgets (follower mode: 30)
 //! seed = 0
 //! subset = "all"             # all | ablation100 (10 scenes x 10 episodes, seeded by `seed`)
 //! mode = "flexvln"            # flexvln: the pipeline; follower: the followers alone, no LLM ("IF only")
@@ -49,9 +49,6 @@ fn d_split() -> String {
 fn d_concurrency() -> usize {
     64
 }
-fn d_max_steps() -> usize {
-    30
-}
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -62,8 +59,12 @@ pub struct RunConfig {
     pub split: String,
     #[serde(default = "d_concurrency")]
     pub concurrency: usize,
-    #[serde(default = "d_max_steps")]
-    pub max_steps: usize,
+    /// An extra cap on the moves of an episode. Unset (the paper): FlexVLN runs end only at
+    /// the budgets (`planner.max_calls` guidances of at most `follower.max_moves` moves);
+    /// follower-only runs stop after
+    /// [`crate::agents::flexvln::FOLLOWER_MAX_STEPS`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_steps: Option<usize>,
     #[serde(default)]
     pub seed: u64,
     /// `all` or `ablation100` (the paper's 100-episode ablation split, seeded by `seed`).
@@ -108,7 +109,7 @@ impl Default for RunConfig {
             dataset: d_dataset(),
             split: d_split(),
             concurrency: d_concurrency(),
-            max_steps: d_max_steps(),
+            max_steps: None,
             seed: 0,
             subset: Default::default(),
             mode: RunMode::Flexvln,
@@ -193,6 +194,13 @@ impl ExperimentConfig {
         }
     }
 
+    /// Whether the agent's prompts carry the house regions' scenes (ground truth): the FlexVLN
+    /// pipeline with `perception.scenes = "regions"` (the followers alone read no scene text).
+    pub fn uses_scenes(&self) -> bool {
+        self.run.mode != RunMode::Follower
+            && self.perception.scenes == crate::agents::flexvln::perception::SceneSource::Regions
+    }
+
     /// The pipeline sections' values, and that every role the pipeline calls has a model.
     pub fn validate_pipeline(&self, path: &Path) -> Result<(), ConfigError> {
         let bad = |field: &str, expected: String| ConfigError::Field {
@@ -203,7 +211,7 @@ impl ExperimentConfig {
         if self.run.concurrency == 0 {
             return Err(bad("run.concurrency", "a positive number of episodes in flight".into()));
         }
-        if self.run.max_steps == 0 {
+        if self.run.max_steps == Some(0) {
             return Err(bad("run.max_steps", "a positive number of moves".into()));
         }
         if self.planner.max_calls == 0 {

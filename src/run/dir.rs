@@ -106,6 +106,7 @@ pub(crate) fn write_results(
     scoring: &ScoringContext,
     records: &mut [EpisodeRecord],
     oracle: bool,
+    scenes: bool,
     out: &Path,
 ) -> Result<serde_json::Value, EvalError> {
     let order: HashMap<&str, usize> = scoring
@@ -130,6 +131,9 @@ pub(crate) fn write_results(
     if oracle {
         metrics["perception_objects"] = ORACLE_NOTE.into();
     }
+    if scenes {
+        metrics["perception_scenes"] = SCENES_NOTE.into();
+    }
     write_atomic(
         &out.join("metrics.json"),
         serde_json::to_vec_pretty(&metrics).unwrap_or_default().as_slice(),
@@ -153,6 +157,17 @@ pub fn submission_entries(records: &[EpisodeRecord]) -> Vec<crate::benchmark::su
 /// What `metrics.json` says when perception used ground-truth annotations.
 pub const ORACLE_NOTE: &str =
     "REVERIE ground-truth object annotations (an oracle detector, stronger than the paper's Faster R-CNN)";
+
+/// What `metrics.json` says when the prompts' scene descriptions came from the house regions.
+pub const SCENES_NOTE: &str =
+    "scene descriptions from CVDN's house regions and REVERIE's object annotations (ground truth, not an MLLM's description)";
+
+/// Whether a run's effective config (the manifest's `config`) put the house regions' scenes
+/// into its prompts (see [`crate::run::config::ExperimentConfig::uses_scenes`]). A manifest
+/// from before scenes existed has no `perception.scenes`: its prompts had none.
+pub fn config_uses_scenes(config: &serde_json::Value) -> bool {
+    config["perception"]["scenes"] == "regions" && config["run"]["mode"] != "follower"
+}
 
 /// Write `bytes` to `path` atomically.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {

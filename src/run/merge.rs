@@ -114,6 +114,7 @@ pub fn merge(root: &DataRoot, runs: &[PathBuf], out: &Path) -> Result<MergeSumma
         &scoring,
         &mut records,
         base["config"]["perception"]["source"] != "precomputed",
+        super::dir::config_uses_scenes(&base["config"]),
         out,
     )?;
     let lines = |it: &mut dyn Iterator<Item = String>| it.map(|l| l + "\n").collect::<String>();

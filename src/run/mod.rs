@@ -29,7 +29,10 @@ pub mod session;
 pub mod sweep;
 
 pub use config::ExperimentConfig;
-pub use dir::{parse_episode_records, read_episode_records, submission_entries, ParsedRecords, ORACLE_NOTE};
+pub use dir::{
+    config_uses_scenes, parse_episode_records, read_episode_records, submission_entries, ParsedRecords, ORACLE_NOTE,
+    SCENES_NOTE,
+};
 pub use eval::eval;
 pub use prepare::{check_limiters, prepare, ChaosPlan, EvalOptions, EvalSummary, PreparedRun, SharedData};
 

@@ -22,7 +22,7 @@ use crate::agents::flexvln::followers::spec::{FollowerSpec, KEYWORD};
 use crate::agents::flexvln::followers::world::{FollowerWorld, RegionIndex};
 use crate::agents::flexvln::locator::Ranker;
 use crate::agents::flexvln::perception::precomputed::PrecomputedObservations;
-use crate::agents::flexvln::perception::PerceptionSource;
+use crate::agents::flexvln::perception::{PerceptionSource, SceneSource, Scenes};
 use crate::agents::EpisodeRecord;
 use crate::benchmark::objects::ObjectIndex;
 use crate::benchmark::score::ScoringContext;
@@ -109,6 +109,8 @@ pub struct PreparedRun {
     pub embedder: Option<EmbedderFactory>,
     /// What the trained followers read (objects by heading, house regions), when any runs.
     pub follower_world: Option<Arc<FollowerWorld>>,
+    /// The house regions' scenes, with `perception.scenes = "regions"`.
+    pub scenes: Option<Arc<Scenes>>,
     /// The experiment file (relative `onnx:` follower paths start from its directory).
     pub config_path: PathBuf,
     /// The episodes to run now (finished ones left out on resume).
@@ -137,6 +139,7 @@ pub struct SharedData {
     embedder: Option<EmbedderFactory>,
     /// What the trained followers read, per split (a sweep's runs share one).
     follower_worlds: HashMap<(crate::benchmark::DatasetKind, String), Arc<FollowerWorld>>,
+    scenes: HashMap<(crate::benchmark::DatasetKind, String), Arc<Scenes>>,
 }
 
 impl SharedData {
@@ -148,6 +151,7 @@ impl SharedData {
             bboxes: None,
             embedder: None,
             follower_worlds: HashMap::new(),
+            scenes: HashMap::new(),
         })
     }
 
@@ -189,6 +193,18 @@ impl SharedData {
         let w = Arc::new(FollowerWorld::build(&scoring.graphs, objects, &regions));
         self.follower_worlds.insert(key, w.clone());
         Ok(w)
+    }
+
+    /// The house regions' scenes of a split's graphs, built once per session.
+    fn scenes(&mut self, scoring: &ScoringContext, objects: &ObjectIndex) -> Result<Arc<Scenes>, EvalError> {
+        let key = (scoring.dataset, scoring.split.clone());
+        if let Some(s) = self.scenes.get(&key) {
+            return Ok(s.clone());
+        }
+        let regions = RegionIndex::load(&self.root)?;
+        let s = Arc::new(Scenes::build(&scoring.graphs, objects, &regions));
+        self.scenes.insert(key, s.clone());
+        Ok(s)
     }
 
     fn embedder(&mut self) -> Result<EmbedderFactory, EvalError> {
@@ -400,6 +416,11 @@ pub fn prepare(
         None
     };
 
+    let scenes = match config.perception.scenes {
+        SceneSource::Regions if config.uses_scenes() => Some(shared.scenes(&scoring, &objects)?),
+        _ => None,
+    };
+
     let ledger_path = opts.out.join("ledger.jsonl");
     let earlier_calls = if opts.resume && ledger_path.exists() {
         Ledger::repair(&ledger_path)?;
@@ -440,6 +461,7 @@ pub fn prepare(
         precomputed,
         embedder,
         follower_world,
+        scenes,
         config_path: opts.config.clone(),
         episodes,
         previous,
@@ -502,7 +524,7 @@ impl PreparedRun {
         let mut sorted = self.previous;
         sorted.extend(records);
         let oracle = self.config.perception.source != PerceptionSource::Precomputed;
-        let metrics = write_results(&self.scoring, &mut sorted, oracle, &self.out)?;
+        let metrics = write_results(&self.scoring, &mut sorted, oracle, self.config.uses_scenes(), &self.out)?;
         let mut end_reasons = std::collections::BTreeMap::new();
         for r in &sorted {
             *end_reasons.entry(r.end_reason.as_str().to_string()).or_insert(0) += 1;

@@ -159,6 +159,7 @@ impl Gateways {
             precomputed: run.precomputed.clone(),
             embedder: run.embedder.clone(),
             follower_world: run.follower_world.clone(),
+            scenes: run.scenes.clone(),
             config_dir,
         })
         .map_err(|e| {

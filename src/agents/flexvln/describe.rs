@@ -5,7 +5,10 @@
 //!   rule ([`crate::env::describe_move`]); `go upstairs` / `go downstairs` moves are written
 //!   without object and scene, as in the paper. The object is one annotated within 3 m of the
 //!   next viewpoint, chosen by a seeded draw (the paper picks at random); the scene is the next
-//!   viewpoint's current position when known, else the objects ahead there.
+//!   viewpoint's scene facing the way the move arrives ([`super::perception::scenes`], from the
+//!   house regions), or with `perception.scenes = "none"` the objects there (`the area with the
+//!   X and the Y`). Either is a function of the scan, the move and the episode's seed: never
+//!   of what other episodes of the run perceived.
 //! - Trajectory description #1: `Turn {angle} degrees. Move {distance} meters.`
 
 use rand::Rng;
@@ -26,11 +29,11 @@ pub struct MoveText {
     pub text: String,
 }
 
-/// What the describer knows about a viewpoint: its annotated objects and, when perceived,
-/// its current position.
+/// What the describer knows about a viewpoint: its annotated objects and, with scenes, its
+/// scene facing the way the move arrives.
 pub struct Surroundings<'a> {
     pub objects: &'a [String],
-    pub position: Option<&'a str>,
+    pub scene: Option<&'a str>,
 }
 
 /// Describe the move `from → to` for an agent facing `heading`.
@@ -53,7 +56,7 @@ pub fn describe(
             } else {
                 format!("the {}", at_to.objects[rng.gen_range(0..at_to.objects.len())])
             };
-            let scene = match at_to.position {
+            let scene = match at_to.scene {
                 Some(p) => p.to_string(),
                 None if at_to.objects.len() > 1 => format!(
                     "the area with the {}",

@@ -177,9 +177,12 @@ impl<'a> Walk<'a> {
                     continue;
                 }
             }
-            // Step 4: face the chosen direction, then follow.
+            // Step 4: follow (facing the chosen direction first with `follower.face_direction`;
+            // the paper uses the Direction only for the verifier's view).
             guidances.push(guidance.clone());
-            self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
+            if cfg.follower.face_direction {
+                self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
+            }
             let text = if cfg.follower.concat_guidances {
                 guidances.join(" ")
             } else {
@@ -228,7 +231,8 @@ impl<'a> Walk<'a> {
             let mv = self.advance(next, how, plan, rec);
             done.push(mv.clone());
             moves.push(mv);
-            if rec.trajectory.len() > cfg.max_steps {
+            // The start is the trajectory's first entry: more entries than the cap, capped.
+            if cfg.max_steps.is_some_and(|cap| rec.trajectory.len() > cap) {
                 return Ok(true);
             }
         }
@@ -236,7 +240,7 @@ impl<'a> Walk<'a> {
     }
 
     /// The followers alone on the episode's instruction (`run.mode = "follower"`): summed
-    /// logits every step, until they stop or `run.max_steps` moves.
+    /// logits every step, until they stop or `run.max_steps` moves (unset: 30).
     async fn followers_alone(&mut self, rec: &mut EpisodeRecord) -> Result<EndReason, Stop> {
         self.start()?;
         let instruction = self.ep.instruction.clone();
@@ -250,7 +254,8 @@ impl<'a> Walk<'a> {
             stopped: false,
         };
         let mut end = EndReason::StepCap;
-        for m in 0..self.s.settings.max_steps {
+        let cap = self.s.settings.max_steps.unwrap_or(super::FOLLOWER_MAX_STEPS);
+        for m in 0..cap {
             let Choice::Move(next) = summed(&self.propose(&instruction, m).await?) else {
                 plan.stopped = true;
                 end = EndReason::Finished;
@@ -311,10 +316,14 @@ impl<'a> Walk<'a> {
 
     fn describe(&mut self, from: NodeIx, to: NodeIx, heading: f64) -> MoveText {
         let names = self.s.objects.visible_names(&self.ep.scan, self.graph.id(to));
-        let position = self.s.perception.known_position(&self.ep.scan, self.graph.id(to));
+        // The next viewpoint's scene facing the way the move arrives.
+        let scene = self
+            .s
+            .perception
+            .scene_toward(self.graph, to, self.graph.heading(from, to));
         let at_to = Surroundings {
             objects: &names,
-            position: position.as_deref(),
+            scene: scene.as_deref(),
         };
         describe::describe(self.graph, from, to, heading, &at_to, &mut self.rng)
     }

@@ -52,6 +52,10 @@ use perception::{PerceptionConfig, PerceptionSource, PositionMode};
 use planner::PlannerConfig;
 use verifier::VerifierConfig;
 
+/// The moves a follower-only run (`run.mode = "follower"`) may make when `run.max_steps` is
+/// unset: the cap every follower row was measured with.
+pub const FOLLOWER_MAX_STEPS: usize = 30;
+
 /// The agent's part of an experiment (built by the run layer from the experiment file).
 #[derive(Debug, Clone)]
 pub struct Settings {
@@ -61,8 +65,8 @@ pub struct Settings {
     pub verifier: VerifierConfig,
     pub follower: FollowerConfig,
     pub locator: LocatorConfig,
-    /// `run.max_steps`: the global cap on moves per episode.
-    pub max_steps: usize,
+    /// `run.max_steps`: an extra cap on moves per episode (none: only the budgets).
+    pub max_steps: Option<usize>,
     /// `run.seed`: seeds each episode's draws (the objects named in move descriptions).
     pub seed: u64,
     /// `run.mode = "follower"`: the followers alone on the instruction, no LLM.
@@ -107,6 +111,8 @@ pub struct Parts {
     pub embedder: Option<EmbedderFactory>,
     /// What the trained followers read (objects by heading, house regions), when any runs.
     pub follower_world: Option<Arc<followers::world::FollowerWorld>>,
+    /// The house regions' scenes, with `perception.scenes = "regions"`.
+    pub scenes: Option<Arc<perception::Scenes>>,
     /// Relative `onnx:` follower paths start here (the experiment file's directory).
     pub config_dir: PathBuf,
 }
@@ -142,6 +148,7 @@ impl FlexVln {
             precomputed,
             embedder,
             follower_world,
+            scenes,
             config_dir,
         } = parts;
         let followers = followers::Ensemble::start(
@@ -156,6 +163,7 @@ impl FlexVln {
             graphs.clone(),
             objects.clone(),
             precomputed,
+            scenes,
         );
         let verifier = VerifierActor::start_supervised(gateway.clone());
         let locator = locator::Locator::start(settings.locator.clone(), embedder);

@@ -9,6 +9,7 @@
 //! max_moves = 5
 //! concat_guidances = true     # followers get all guidances so far
 //! keep_map = true             # followers keep the visited map across guidances
+//! face_direction = false      # true: turn to face the planner's Direction before following
 //! ensemble = "arbiter"        # arbiter: LLM multiple choice on disagreement; summed: the "Ensemble" baseline
 //! max_reasks = 2              # the arbiter's
 //! ```
@@ -59,6 +60,12 @@ pub struct FollowerConfig {
     pub concat_guidances: bool,
     #[serde(default = "d_true")]
     pub keep_map: bool,
+    /// Turn the agent to face the planner's Direction before the followers start. The paper
+    /// uses the Direction only to pick the view the verifier judges, and the guidance is
+    /// written from the observation's frame (its Front is the agent's heading), so the
+    /// default leaves the heading as it is; `true` is the behaviour before issue 15.
+    #[serde(default)]
+    pub face_direction: bool,
     #[serde(default)]
     pub ensemble: EnsembleMode,
     #[serde(default = "d_reasks")]
@@ -75,6 +82,7 @@ impl Default for FollowerConfig {
             max_moves: d_moves(),
             concat_guidances: true,
             keep_map: true,
+            face_direction: false,
             ensemble: EnsembleMode::Arbiter,
             max_reasks: d_reasks(),
         }

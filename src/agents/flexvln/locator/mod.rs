@@ -12,7 +12,7 @@ pub mod config;
 pub mod reply;
 
 pub use crate::actors::flexvln::locator::{EmbedderFactory, LocatorActor, Rank};
-pub use config::{LocatorConfig, Ranker};
+pub use config::{LocatorConfig, Ranker, TieBreak};
 pub use reply::{parse, schema, TargetError};
 
 use actix::Addr;
@@ -20,7 +20,7 @@ use actix::Addr;
 use super::ask::{Asker, Question, Role, Stop};
 use crate::actors::supervision::ask_actor;
 use crate::agents::EpisodeRecord;
-use crate::benchmark::objects::ObjectIndex;
+use crate::benchmark::objects::{ObjectAnnotation, ObjectIndex};
 use crate::benchmark::{DatasetKind, Episode};
 use crate::llm::structured::ReplySchema;
 use crate::prompts::{PromptError, PromptSet};
@@ -115,7 +115,7 @@ impl Locator {
                     candidates: names.clone(),
                 })
                 .await?;
-                here[ranked.first().map(|r| r.0).unwrap_or(0)].obj_id.clone()
+                here[choose(&here, &ranked, self.config.tie_break)].obj_id.clone()
             }
             (false, None) => {
                 return Err(Stop::Other(
@@ -125,5 +125,27 @@ impl Locator {
         });
         rec.target_phrase = Some(target);
         Ok(())
+    }
+}
+
+/// The object the locator names: the best of `ranked` (`(index into objects, similarity)`,
+/// best first), and among objects of exactly that similarity the one `rule` prefers.
+pub fn choose(objects: &[ObjectAnnotation], ranked: &[(usize, f32)], rule: TieBreak) -> usize {
+    let Some(&(first, best)) = ranked.first() else {
+        return 0;
+    };
+    match rule {
+        TieBreak::FileOrder => ranked
+            .iter()
+            .filter(|r| r.1 == best)
+            .map(|r| r.0)
+            .min()
+            .unwrap_or(first),
+        TieBreak::MostViews => ranked
+            .iter()
+            .filter(|r| r.1 == best)
+            .map(|r| r.0)
+            .min_by_key(|&i| (std::cmp::Reverse(objects.get(i).map_or(0, |o| o.visible_pos.len())), i))
+            .unwrap_or(first),
     }
 }

@@ -7,9 +7,12 @@
 //! # file = "observations.jsonl"  # the precomputed source's observations (relative: to the file that says it)
 //! # images = "/data/mp3d"      # the vlm source's skybox root: <images>/<scan>/matterport_skybox_images/
 //! # image_size = 448          # pixels per rendered 90° view
+//! scenes = "regions"          # regions: scene phrases from the house regions (ground truth); none: no scene text
 //! ```
 
 use serde::{Deserialize, Serialize};
+
+pub use super::scenes::SceneSource;
 
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default)]
 #[serde(rename_all = "lowercase")]
@@ -48,6 +51,9 @@ pub struct PerceptionConfig {
     /// Side in pixels of each rendered view (90° field of view).
     #[serde(default = "d_image_size")]
     pub image_size: u32,
+    /// Where the views' scene descriptions and the moves' `facing toward {scene}` come from.
+    #[serde(default)]
+    pub scenes: SceneSource,
 }
 
 fn d_image_size() -> u32 {
@@ -62,6 +68,7 @@ impl Default for PerceptionConfig {
             file: None,
             images: None,
             image_size: d_image_size(),
+            scenes: SceneSource::default(),
         }
     }
 }

@@ -9,6 +9,8 @@
 //! - [`annotations`]: the `annotations` source (REVERIE's ground-truth objects: an oracle
 //!   detector) and the [`Observation`] text.
 //! - [`precomputed`]: the `precomputed` source (observations made offline).
+//! - [`scenes`]: scene descriptions from the house regions (ground truth), for the
+//!   `annotations` views and the moves' `facing toward {scene}`.
 //! - [`vlm`]: the `vlm` source, the paper's two-round MLLM conversation over four views
 //!   rendered from MP3D skyboxes ([`skybox`]).
 //! - [`position`]: the current-position role, its schema and parser.
@@ -21,12 +23,14 @@ pub mod annotations;
 pub mod config;
 pub mod position;
 pub mod precomputed;
+pub mod scenes;
 pub mod skybox;
 pub mod vlm;
 
 pub use crate::actors::flexvln::perception::{Perceive, PerceptionActor};
 pub use annotations::{Observation, View};
 pub use config::{PerceptionConfig, PerceptionSource, PositionMode};
+pub use scenes::{SceneSource, Scenes};
 
 use actix::Addr;
 use dashmap::DashMap;
@@ -51,6 +55,8 @@ pub struct Perception {
     positions: DashMap<(String, String), String>,
     /// `vlm` perceptions per (scan, viewpoint, heading bucket).
     vlm: DashMap<(String, String, u16), Arc<VlmView>>,
+    /// The house regions' scenes (`perception.scenes = "regions"`).
+    scenes: Option<Arc<Scenes>>,
 }
 
 impl Perception {
@@ -60,13 +66,20 @@ impl Perception {
         graphs: Arc<HashMap<String, Arc<NavGraph>>>,
         objects: Arc<ObjectIndex>,
         precomputed: Option<Arc<PrecomputedObservations>>,
+        scenes: Option<Arc<Scenes>>,
     ) -> Perception {
+        // Only the annotations source takes its views' scenes from the regions: the others
+        // bring their own.
+        let view_scenes = scenes
+            .clone()
+            .filter(|_| config.source == PerceptionSource::Annotations);
         Perception {
-            actor: PerceptionActor::start_supervised(graphs, objects.clone(), precomputed),
+            actor: PerceptionActor::start_supervised(graphs, objects.clone(), precomputed, view_scenes),
             config,
             objects,
             positions: DashMap::new(),
             vlm: DashMap::new(),
+            scenes,
         }
     }
 
@@ -122,11 +135,11 @@ impl Perception {
         ))
     }
 
-    /// The current position at `viewpoint`, if perception has inferred it.
-    pub fn known_position(&self, scan: &str, viewpoint: &str) -> Option<String> {
-        self.positions
-            .get(&(scan.to_string(), viewpoint.to_string()))
-            .map(|p| p.clone())
+    /// The scene of `ix` seen facing `heading` (its Front view's scene phrase), for the
+    /// moves' `facing toward {scene}`: from the house regions, so a function of the scan,
+    /// viewpoint and heading only; `None` with `perception.scenes = "none"`.
+    pub fn scene_toward(&self, graph: &NavGraph, ix: NodeIx, heading: f64) -> Option<String> {
+        self.scenes.as_ref().map(|s| s.view(graph, ix, heading, Sector::Front))
     }
 
     /// The `vlm` perception of `ix` at `heading`'s bucket, memoised.
