@@ -213,9 +213,13 @@ fn a_real_run_is_reported_and_the_page_loads_in_headless_chromium_with_its_plots
             "rvu-mock",
             "rvu_mock",
             "mock-model",
-            "annotations (oracle objects)†",
+            "annotations (oracle objects, scenes)†",
             "6 [split: 3,521]"
         ]
+    );
+    assert!(
+        md.contains("† Scenes: scene descriptions from CVDN's house regions"),
+        "the ground-truth scenes are declared under the table"
     );
     for (cell, key) in row[5..9].iter().zip(["tl", "osr", "sr", "spl"]) {
         assert_eq!(cell, &format!("{:.2}", metrics[key].as_f64().unwrap()), "{key}");
