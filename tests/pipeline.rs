@@ -575,7 +575,7 @@ fn scenes_come_from_the_house_regions_and_a_move_reads_the_same_whatever_ran_bef
             },
         )
         .unwrap();
-        assert!(s.end_reasons.get("finished").is_some(), "{:?}", s.end_reasons);
+        assert!(s.end_reasons.contains_key("finished"), "{:?}", s.end_reasons);
         let m: Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
         assert!(
             m["perception_scenes"]
