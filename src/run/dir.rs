@@ -166,7 +166,10 @@ pub const SCENES_NOTE: &str =
 /// into its prompts (see [`crate::run::config::ExperimentConfig::uses_scenes`]). A manifest
 /// from before scenes existed has no `perception.scenes`: its prompts had none.
 pub fn config_uses_scenes(config: &serde_json::Value) -> bool {
-    config["perception"]["scenes"] == "regions" && config["run"]["mode"] != "follower"
+    // The agent key is left out for FlexVLN, the default.
+    config["perception"]["scenes"] == "regions"
+        && config["run"]["mode"] != "follower"
+        && config.get("agent").is_none_or(|a| a == "flexvln")
 }
 
 /// Write `bytes` to `path` atomically.
