@@ -253,6 +253,8 @@ fn the_parsers_never_panic_and_only_ever_move_to_a_candidate_on_any_unicode() {
 fn toy_root(dir: &Path) -> PathBuf {
     let data = dir.join("data");
     toy_scan(&data);
+    // FlexVLN runs on this root read the house regions for their scenes.
+    crate::support::toy_regions(&data);
     std::fs::create_dir_all(data.join("reverie")).unwrap();
     std::fs::write(
         data.join("reverie/BBoxes.json"),

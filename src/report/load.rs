@@ -46,6 +46,8 @@ pub struct RunManifest {
     pub planner_source: String,
     /// The verifier ran on text (the rule of [`crate::run::dir::labels`]).
     pub text_verifier: bool,
+    /// Whether the run's prompts carried the house regions' scenes (ground truth).
+    pub scenes: bool,
     /// Role → (model key, provider model name), from `config.llm.roles` and `models`.
     pub roles: BTreeMap<String, (String, String)>,
     /// `(index, count)` of a shard.
@@ -189,6 +191,7 @@ impl RunManifest {
             perception_source,
             planner_source,
             text_verifier,
+            scenes: crate::run::config_uses_scenes(&Value::Object(config.clone())),
             roles,
             shard,
             merged_from: m

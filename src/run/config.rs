@@ -14,7 +14,7 @@
 //! dataset = "reverie"         # reverie | r2r | cvdn | soon
 //! split = "val_unseen"
 //! concurrency = 64            # episodes in flight
-//! max_steps = 30              # global cap on moves per episode
+//! # max_steps = 30            # an extra cap on moves per episode; unset: none beyond the budgets (follower mode: 30)
 //! seed = 0
 //! subset = "all"             # all | ablation100 (10 scenes x 10 episodes, seeded by `seed`)
 //! mode = "flexvln"            # flexvln: the pipeline; follower: the followers alone, no LLM ("IF only")
@@ -58,9 +58,6 @@ fn d_split() -> String {
 fn d_concurrency() -> usize {
     64
 }
-fn d_max_steps() -> usize {
-    30
-}
 fn d_breaker() -> u32 {
     5
 }
@@ -77,8 +74,12 @@ pub struct RunConfig {
     pub split: String,
     #[serde(default = "d_concurrency")]
     pub concurrency: usize,
-    #[serde(default = "d_max_steps")]
-    pub max_steps: usize,
+    /// An extra cap on the moves of an episode. Unset (the paper): FlexVLN runs end only at
+    /// the budgets (`planner.max_calls` guidances of at most `follower.max_moves` moves);
+    /// follower-only runs stop after
+    /// [`crate::agents::flexvln::FOLLOWER_MAX_STEPS`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_steps: Option<usize>,
     #[serde(default)]
     pub seed: u64,
     /// `all` or `ablation100` (the paper's 100-episode ablation split, seeded by `seed`).
@@ -130,7 +131,7 @@ impl Default for RunConfig {
             dataset: d_dataset(),
             split: d_split(),
             concurrency: d_concurrency(),
-            max_steps: d_max_steps(),
+            max_steps: None,
             seed: 0,
             subset: Default::default(),
             mode: RunMode::Flexvln,
@@ -244,6 +245,14 @@ impl ExperimentConfig {
         }
     }
 
+    /// Whether the agent's prompts carry the house regions' scenes (ground truth): the FlexVLN
+    /// agent's pipeline (not NavGPT, not the followers alone) with `perception.scenes = "regions"`.
+    pub fn uses_scenes(&self) -> bool {
+        self.agent == crate::agents::AgentKind::Flexvln
+            && self.run.mode != RunMode::Follower
+            && self.perception.scenes == crate::agents::flexvln::perception::SceneSource::Regions
+    }
+
     /// The pipeline sections' values, and that every role the pipeline calls has a model.
     pub fn validate_pipeline(&self, path: &Path) -> Result<(), ConfigError> {
         let bad = |field: &str, expected: String| ConfigError::Field {
@@ -254,7 +263,7 @@ impl ExperimentConfig {
         if self.run.concurrency == 0 {
             return Err(bad("run.concurrency", "a positive number of episodes in flight".into()));
         }
-        if self.run.max_steps == 0 {
+        if self.run.max_steps == Some(0) {
             return Err(bad("run.max_steps", "a positive number of moves".into()));
         }
         if !(self.run.stop_grace_s.is_finite() && self.run.stop_grace_s >= 0.0) {

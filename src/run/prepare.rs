@@ -20,7 +20,7 @@ use crate::agents::flexvln::followers::spec::{FollowerSpec, KEYWORD};
 use crate::agents::flexvln::followers::world::{FollowerWorld, RegionIndex};
 use crate::agents::flexvln::locator::Ranker;
 use crate::agents::flexvln::perception::precomputed::PrecomputedObservations;
-use crate::agents::flexvln::perception::PerceptionSource;
+use crate::agents::flexvln::perception::{PerceptionSource, SceneSource, Scenes};
 use crate::agents::{AgentKind, EpisodeRecord};
 use crate::benchmark::objects::ObjectIndex;
 use crate::benchmark::score::ScoringContext;
@@ -175,6 +175,8 @@ pub struct PreparedRun {
     pub embedder: Option<EmbedderFactory>,
     /// What the trained followers read (objects by heading, house regions), when any runs.
     pub follower_world: Option<Arc<FollowerWorld>>,
+    /// The house regions' scenes, with `perception.scenes = "regions"`.
+    pub scenes: Option<Arc<Scenes>>,
     /// The experiment file, absolute (relative `onnx:` follower paths start from its directory).
     pub config_path: PathBuf,
     /// The episodes to run now (finished ones left out on resume).
@@ -209,6 +211,7 @@ pub struct SharedData {
     embedder: Option<EmbedderFactory>,
     /// What the trained followers read, per split (a sweep's runs share one).
     follower_worlds: HashMap<(crate::benchmark::DatasetKind, String), Arc<FollowerWorld>>,
+    scenes: HashMap<(crate::benchmark::DatasetKind, String), Arc<Scenes>>,
 }
 
 impl SharedData {
@@ -225,6 +228,7 @@ impl SharedData {
             bboxes: None,
             embedder: None,
             follower_worlds: HashMap::new(),
+            scenes: HashMap::new(),
         })
     }
 
@@ -266,6 +270,18 @@ impl SharedData {
         let w = Arc::new(FollowerWorld::build(&scoring.graphs, objects, &regions));
         self.follower_worlds.insert(key, w.clone());
         Ok(w)
+    }
+
+    /// The house regions' scenes of a split's graphs, built once per session.
+    fn scenes(&mut self, scoring: &ScoringContext, objects: &ObjectIndex) -> Result<Arc<Scenes>, EvalError> {
+        let key = (scoring.dataset, scoring.split.clone());
+        if let Some(s) = self.scenes.get(&key) {
+            return Ok(s.clone());
+        }
+        let regions = RegionIndex::load(&self.root)?;
+        let s = Arc::new(Scenes::build(&scoring.graphs, objects, &regions));
+        self.scenes.insert(key, s.clone());
+        Ok(s)
     }
 
     fn embedder(&mut self) -> Result<EmbedderFactory, EvalError> {
@@ -602,6 +618,12 @@ fn finish_prepare(
     } else {
         None
     };
+
+    let scenes = match config.perception.scenes {
+        SceneSource::Regions if config.uses_scenes() => Some(tri!(shared.scenes(&scoring, &objects))),
+        _ => None,
+    };
+
     let ledger_path = dir.file("ledger.jsonl");
     let earlier_calls = if opts.resume && ledger_path.exists() {
         tri!(Ledger::repair(&ledger_path));
@@ -641,6 +663,7 @@ fn finish_prepare(
         precomputed,
         embedder,
         follower_world,
+        scenes,
         config_path,
         episodes,
         selected,

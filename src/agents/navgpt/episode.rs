@@ -5,7 +5,7 @@
 //! `stop` ends the walk; a viewpoint id moves the agent there (facing the direction of the
 //! move), then the history summariser updates the history with the move and the new
 //! observation ([`super::summary`]), which becomes that step's `Observation` in the
-//! scratchpad. The walk also ends after `navgpt.max_steps` steps or `run.max_steps` moves
+//! scratchpad. The walk also ends after `navgpt.max_steps` steps or `run.max_steps` moves (when set)
 //! (the last move then gets no summary: nothing would read it). REVERIE episodes end with
 //! the FlexVLN locator on the final viewpoint, as FlexVLN's do. Every outcome ends in one
 //! [`EpisodeRecord`].
@@ -114,7 +114,9 @@ async fn walk(
             action: next.id.clone(),
             summary: None,
         };
-        if rec.planner_calls as usize >= cfg.max_steps || rec.trajectory.len() > s.settings.max_steps {
+        if rec.planner_calls as usize >= cfg.max_steps
+            || s.settings.max_steps.is_some_and(|cap| rec.trajectory.len() > cap)
+        {
             rec.steps.push(step);
             return Ok(EndReason::StepCap);
         }

@@ -61,8 +61,8 @@ pub struct Settings {
     pub perception: PerceptionConfig,
     pub locator: locator::LocatorConfig,
     pub navgpt: NavGptConfig,
-    /// `run.max_steps`: the global cap on moves per episode.
-    pub max_steps: usize,
+    /// `run.max_steps`: an extra cap on moves per episode (none: only `navgpt.max_steps`).
+    pub max_steps: Option<usize>,
 }
 
 impl Settings {
@@ -130,6 +130,8 @@ impl NavGpt {
             graphs.clone(),
             objects.clone(),
             precomputed,
+            // NavGPT's observations keep their own form: no house-region scenes.
+            None,
         );
         let locator = locator::Locator::start(settings.locator.clone(), embedder);
         let asker = ask::Asker::new(Arc::new(settings.llm.clone()), Arc::new(prompts), gateway.clone(), None);

@@ -691,6 +691,9 @@ pub fn labels(config: &serde_json::Value) -> Vec<(&'static str, &'static str)> {
     if verifies && config["perception"]["source"] != "vlm" {
         out.push(("verifier_evidence", TEXT_VERIFIER_NOTE));
     }
+    if config_uses_scenes(config) {
+        out.push(("perception_scenes", SCENES_NOTE));
+    }
     if config["planner"]["source"] == "oracle" {
         out.push((
             "planner_source",
@@ -702,6 +705,20 @@ pub fn labels(config: &serde_json::Value) -> Vec<(&'static str, &'static str)> {
 
 /// What `metrics.json` says when the verifier saw text instead of an image.
 pub const TEXT_VERIFIER_NOTE: &str = "the verifier judged the text of the chosen view's ground-truth objects, not its image (the paper's Qwen2-VL sees the image; perception.source = \"vlm\" gives it)";
+
+/// What `metrics.json` says when the prompts' scene descriptions came from the house regions.
+pub const SCENES_NOTE: &str =
+    "scene descriptions from CVDN's house regions and REVERIE's object annotations (ground truth, not an MLLM's description)";
+
+/// Whether a run's effective config (the manifest's `config`) put the house regions' scenes
+/// into its prompts (see [`crate::run::config::ExperimentConfig::uses_scenes`]). A manifest
+/// from before scenes existed has no `perception.scenes`: its prompts had none.
+pub fn config_uses_scenes(config: &serde_json::Value) -> bool {
+    // The agent key is left out for FlexVLN, the default.
+    config["perception"]["scenes"] == "regions"
+        && config["run"]["mode"] != "follower"
+        && config.get("agent").is_none_or(|a| a == "flexvln")
+}
 
 /// What `metrics.json` says when perception used ground-truth annotations.
 pub const ORACLE_NOTE: &str =

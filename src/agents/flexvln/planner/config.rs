@@ -6,7 +6,7 @@
 //! max_reasks = 2
 //! history = "trajectory2"     # trajectory2 | trajectory1 | none
 //! include_guidances = false   # also list the previous guidances
-//! action_space = true         # false: the "w/o action space" ablation
+//! action_space = true         # false: the "w/o action space" ablation (the prompt lists no action phrases, the parser checks none)
 //! source = "llm"              # llm | oracle: guidance from the ground-truth path, no LLM (an offline ceiling)
 //! ```
 
@@ -42,6 +42,17 @@ pub enum PlannerSource {
     /// action-description rule, `Finished!` at the goal; no LLM. Not a FlexVLN result: an
     /// offline ceiling of what the followers and the locator make of ideal guidance.
     Oracle,
+}
+
+impl HistoryMode {
+    /// The name in experiment files (and in `prompts/planner/history_<name>.txt`).
+    pub fn name(self) -> &'static str {
+        match self {
+            HistoryMode::Trajectory2 => "trajectory2",
+            HistoryMode::Trajectory1 => "trajectory1",
+            HistoryMode::None => "none",
+        }
+    }
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
