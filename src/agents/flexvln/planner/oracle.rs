@@ -186,7 +186,7 @@ mod tests {
         plan(g, ep, g.ix(at).unwrap(), heading, 5, |f, t, h| {
             let at_to = Surroundings {
                 objects: &objects,
-                position: None,
+                scene: None,
             };
             describe::describe(g, f, t, h, &at_to, &mut rng)
         })
