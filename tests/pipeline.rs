@@ -648,7 +648,9 @@ fn the_loop_follows_the_paper_no_turn_to_the_direction_no_extra_step_cap_unless_
     };
     // The paper: the Direction picks the verifier's view only; the followers start facing
     // where the agent faced (north), so "go forward" leads to c (37°), not b (90°, Right).
-    let paper = walk("", "", "paper");
+    // (20 planner calls, so that the walk outlasts the old 30-move cap: the keyword followers
+    // make two moves a guidance.)
+    let paper = walk("[planner]\nmax_calls = 20\n", "", "paper");
     assert_eq!(paper.plans[0].direction, "right");
     assert_eq!(paper.trajectory[1].viewpoint, "c", "{:?}", paper.plans[0].moves);
     assert_eq!(paper.end_reason.as_str(), "planner_budget");

@@ -905,7 +905,7 @@ mod tests {
         c.oracle_note = Some("ground-truth objects (an oracle)".into());
         c.scene_note = Some("scenes from the house regions".into());
         let tc = &metric_tables(&[c])[0];
-        assert_eq!(tc.rows[0][3], "annotations (oracle objects, scenes)†");
+        assert_eq!(tc.rows[0][4], "annotations (oracle objects, scenes)†");
         assert!(
             tc.notes.iter().any(|n| n == "† Scenes: scenes from the house regions."),
             "{:?}",
