@@ -296,10 +296,13 @@ fn budgets_end_episodes_with_their_reason() {
         arbitrations > 0,
         "the keyword followers disagree somewhere along these walks"
     );
-    assert!(records(&dir.path().join("run"))
-        .iter()
-        .flat_map(|r| r.plans.iter().flat_map(|p| p.moves.iter()))
-        .any(|m| m.decided_by == "arbiter"));
+    // The arbiter was asked through the gateway. (Its choice is not always a move: the mock
+    // answers option A, which with the version-3 followers is often the first follower's stop.)
+    assert!(
+        s.ledger.by_role.contains_key("arbiter"),
+        "{:?}",
+        s.ledger.by_role.keys()
+    );
     assert_eq!(
         s.ledger.by_role.get("arbiter").map(|t| t.calls as u32).unwrap_or(0),
         arbitrations

@@ -142,13 +142,15 @@ fn a_key_in_an_unreachable_base_url_stays_out_of_errors_logs_and_records() {
     let exp = write_exp(dir.path(), &base);
     let run = dir.path().join("run");
     let out = eval_in(dir.path(), &exp, &run, &["--limit", "1"]);
-    // The errors name the endpoint, masked.
-    let ledger = std::fs::read_to_string(run.join("ledger.jsonl")).unwrap_or_default();
-    let all = format!("{}{}{ledger}", stderr(&out), stdout(&out));
+    // The start-up check finds the endpoint unreachable before any episode (and before the
+    // run directory exists); its error names the field and the endpoint, never the key.
+    assert!(!out.status.success());
+    let all = format!("{}{}", stderr(&out), stdout(&out));
     assert!(
-        all.contains(&format!("127.0.0.1:{port}/v1/chat/completions?api-key=***")),
-        "the failed calls do not show the masked URL:\n{all}"
+        all.contains("llm.models.m.base_url") && all.contains(&format!("127.0.0.1:{port}")),
+        "the error does not name the field and the endpoint:\n{all}"
     );
+    assert!(!run.exists(), "no run directory for a run that could not start");
     std::fs::remove_file(&exp).unwrap();
     assert_no_key(&out, dir.path(), &[USERINFO_KEY, QUERY_KEY]);
 }

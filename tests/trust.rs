@@ -56,6 +56,22 @@ fn toy_root(dir: &Path, scans: usize, per_scan: usize) -> PathBuf {
             }));
         }
     }
+    // CVDN's house regions, which the scene phrases read: a and b in one region, c and d in
+    // another, in every scan.
+    let regions: serde_json::Map<String, Value> = (0..scans)
+        .map(|s| (format!("toy{s}"), json!({"0": ["a", "b"], "1": ["c", "d"]})))
+        .collect();
+    let objs: serde_json::Map<String, Value> = (0..scans)
+        .map(|s| (format!("toy{s}"), json!({"sofa": ["1"]})))
+        .collect();
+    let res = data.join("mp3d_meta/cvdn_resources");
+    std::fs::create_dir_all(&res).unwrap();
+    std::fs::write(
+        res.join("house_region_to_panorama.json"),
+        Value::Object(regions).to_string(),
+    )
+    .unwrap();
+    std::fs::write(res.join("house_obj_regions.json"), Value::Object(objs).to_string()).unwrap();
     std::fs::create_dir_all(data.join("reverie")).unwrap();
     std::fs::write(data.join("reverie/BBoxes.json"), Value::Object(bboxes).to_string()).unwrap();
     std::fs::write(
