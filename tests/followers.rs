@@ -1147,6 +1147,7 @@ fn soon_episodes_predict_the_target_direction_from_the_located_objects_box() {
     let tmp = tempfile::tempdir().unwrap();
     let d = tmp.path();
     crate::support::toy_scan(d);
+    crate::support::toy_regions(d);
     std::fs::create_dir_all(d.join("reverie")).unwrap();
     // At d: a vase straight ahead in view 13 (heading 30°, level), a sofa in view 20.
     // Nothing is annotated at a.

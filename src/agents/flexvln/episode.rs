@@ -199,27 +199,7 @@ impl<'a> Walk<'a> {
             if cfg.follower.face_direction {
                 self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
             }
-            // With concatenated guidance the followers get every guidance so far and where
-            // this one begins, so that they start it at its own first clause.
-            let (text, start) = if cfg.follower.concat_guidances {
-                let text = guidances.join(" ");
-                let start = text.len() - guidance.len();
-                (text, start)
-            } else {
-                (guidance.clone(), 0)
-            };
-            if !cfg.follower.keep_map {
-                self.visited = vec![self.cur];
-            }
-            let reading = Reading {
-                text: &text,
-                start,
-                kind: TextKind::Guidance,
-                index: guidances.len() - 1,
-                keep_map: cfg.follower.keep_map,
-            };
-            let capped = self.follow(rec, &mut plan, &reading, &guidance, &mut moves).await?;
-            rec.plans.push(plan);
+            let capped = self.execute(rec, plan, &guidances, &mut moves).await?;
             if capped {
                 return Ok(EndReason::StepCap);
             }
@@ -253,7 +233,7 @@ impl<'a> Walk<'a> {
                     route,
                 } => (direction, guidance, route),
             };
-            let mut plan = PlanRecord {
+            let plan = PlanRecord {
                 thought: format!("oracle: the next {} moves of the route to the goal", route.len() - 1),
                 direction: direction.name().into(),
                 guidance: guidance.clone(),
@@ -264,29 +244,48 @@ impl<'a> Walk<'a> {
             };
             guidances.push(guidance.clone());
             self.heading = geometry::wrap_tau(self.heading + sector_offset(direction));
-            let (text, start) = if cfg.follower.concat_guidances {
-                let text = guidances.join(" ");
-                let start = text.len() - guidance.len();
-                (text, start)
-            } else {
-                (guidance.clone(), 0)
-            };
-            if !cfg.follower.keep_map {
-                self.visited = vec![self.cur];
-            }
-            let reading = Reading {
-                text: &text,
-                start,
-                kind: TextKind::Guidance,
-                index: guidances.len() - 1,
-                keep_map: cfg.follower.keep_map,
-            };
-            let capped = self.follow(rec, &mut plan, &reading, &guidance, &mut moves).await?;
-            rec.plans.push(plan);
+            let capped = self.execute(rec, plan, &guidances, &mut moves).await?;
             if capped {
                 return Ok(EndReason::StepCap);
             }
         }
+    }
+
+    /// Step 4 for the last of `guidances` (the planner's or the oracle's), recorded in `rec`
+    /// with its `plan`: what the followers read (with concatenated guidance every guidance so
+    /// far and where this one begins, so that they start it at its own first clause), the map
+    /// forgotten without `keep_map`, then [`Self::follow`]. True when the step cap ended the walk.
+    async fn execute(
+        &mut self,
+        rec: &mut EpisodeRecord,
+        mut plan: PlanRecord,
+        guidances: &[String],
+        moves: &mut Vec<MoveText>,
+    ) -> Result<bool, Stop> {
+        let cfg = &self.s.settings;
+        let Some(guidance) = guidances.last() else {
+            return Err(Stop::Other("no guidance to follow".into()));
+        };
+        let (text, start) = if cfg.follower.concat_guidances {
+            let text = guidances.join(" ");
+            let start = text.len() - guidance.len();
+            (text, start)
+        } else {
+            (guidance.clone(), 0)
+        };
+        if !cfg.follower.keep_map {
+            self.visited = vec![self.cur];
+        }
+        let reading = Reading {
+            text: &text,
+            start,
+            kind: TextKind::Guidance,
+            index: guidances.len() - 1,
+            keep_map: cfg.follower.keep_map,
+        };
+        let capped = self.follow(rec, &mut plan, &reading, guidance, moves).await?;
+        rec.plans.push(plan);
+        Ok(capped)
     }
 
     /// Step 4 for one guidance: at most `max_moves` moves. `reading` is what the followers
