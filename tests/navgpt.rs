@@ -137,6 +137,26 @@ fn summaries_are_read_cut_at_a_word_and_never_empty() {
     );
     assert!(summary::parse("History:   ", 100).is_err());
     assert!(summary::parse(r#"{"summary": "x"}"#, 100).is_err());
+    // The format's placeholder, as SmolLM2 wrote it, in every form: refused, saying why.
+    for placeholder in [
+        "History: <the updated history>",
+        "<the updated history>",
+        r#"{"history": "<the updated history>"}"#,
+        "History: \"<the updated history>\"",
+        "  < anything in brackets >  ",
+    ] {
+        let e = summary::parse(placeholder, 100).unwrap_err();
+        assert!(e.to_string().contains("placeholder"), "{placeholder}: {e}");
+    }
+    // Text with brackets in it is a history.
+    assert_eq!(
+        summary::parse("History: <a> then the hall <b>", 100).unwrap(),
+        "<a> then the hall <b>"
+    );
+    assert_eq!(
+        summary::parse("History: moved 2 < 3 m.", 100).unwrap(),
+        "moved 2 < 3 m."
+    );
     assert_eq!(summary::parse("History: one two three four", 12).unwrap(), "one two…");
     assert_eq!(summary::cut("ééééé", 3), "ééé…");
     assert!(summary::schema(300).schema["properties"]["history"]["maxLength"] == 300);
@@ -640,6 +660,42 @@ fn structured_mode_sends_the_candidates_as_an_enum_and_reads_json() {
     assert!(text_of(&first.body, 0).contains("Reply with one JSON object"));
     let summary = reqs.iter().find(|r| role(&r.body) == "summary").unwrap();
     assert!(summary.body["response_format"]["json_schema"]["schema"]["properties"]["history"].is_object());
+}
+
+/// `restless`, whose summariser first writes the format's placeholder, as SmolLM2 did.
+fn placeholder_first(b: &Value) -> String {
+    if role(b) == "summary" && b["messages"].as_array().map(Vec::len).unwrap_or(0) <= 2 {
+        return "History: <the updated history>".into();
+    }
+    restless(b)
+}
+
+#[test]
+fn a_summary_that_only_repeats_the_placeholder_is_reasked() {
+    let toy = Toy::new(placeholder_first);
+    let s = toy.eval("[navgpt]\nmax_steps = 3\n", &["1_7_0"], "run");
+    assert_eq!(s.end_reasons.get("step_cap"), Some(&1));
+    // Two summaries (the last move gets none), each refused once and re-asked.
+    assert_eq!(s.ledger.by_role["navgpt_summary"].calls, 4);
+    assert_eq!(s.ledger.by_role["navgpt_summary"].reasks, 2);
+    let rec = &records(&toy.dir.path().join("run"))[0];
+    assert_eq!(rec.steps[0].summary.as_deref(), Some("walked on."));
+    assert_eq!(rec.steps[1].summary.as_deref(), Some("walked on."));
+    let reask = toy
+        .server
+        .requests()
+        .into_iter()
+        .find(|r| role(&r.body) == "summary" && r.body["messages"].as_array().unwrap().len() == 4)
+        .unwrap();
+    assert_eq!(reask.body["messages"][2]["content"], "History: <the updated history>");
+    assert!(text_of(&reask.body, 3).contains("placeholder"), "{}", reask.body);
+    // The next step's prompt shows the history, never the placeholder.
+    assert!(toy
+        .server
+        .requests()
+        .iter()
+        .filter(|r| role(&r.body) == "step")
+        .all(|r| !text_of(&r.body, 1).contains("<the updated history>")));
 }
 
 #[test]

@@ -5,8 +5,10 @@
 //! long the walk.
 //!
 //! The reply is `History: <the updated history>` (the label may be left out) or, in
-//! structured mode, `{"history": "..."}`; an empty one is re-asked. A summary longer than
-//! `navgpt.summary_chars` is cut at a word.
+//! structured mode, `{"history": "..."}`; an empty one is re-asked, and so is one that only
+//! repeats the format's placeholder (`<the updated history>`, any `<…>` alone): SmolLM2
+//! wrote that every time, it parsed as a history, and the history never grew. A summary
+//! longer than `navgpt.summary_chars` is cut at a word.
 //!
 //! With `navgpt.history = "template"` (the public code's default) no LLM is asked: the
 //! step's summary is [`template`], the move and the new viewpoint's position in a fixed
@@ -37,6 +39,10 @@ pub struct SummaryInput<'a> {
 pub enum SummaryError {
     #[error("the history is empty: write the updated history after `History:`")]
     Empty,
+    #[error(
+        "the history is the reply format's placeholder `{0}`, not a history: write what the agent has done and seen"
+    )]
+    Placeholder(String),
     #[error("the JSON reply does not follow the schema: {0}")]
     Json(String),
 }
@@ -117,7 +123,20 @@ pub fn parse(reply: &str, max_chars: usize) -> Result<String, SummaryError> {
     if one.is_empty() {
         return Err(SummaryError::Empty);
     }
+    if is_placeholder(one) {
+        return Err(SummaryError::Placeholder(cut(one, 60)));
+    }
     Ok(cut(one, max_chars))
+}
+
+/// Whether `s` is nothing but a format placeholder: one `<…>` span (quotes around it
+/// allowed) with no other `<` or `>` inside, such as `<the updated history>`.
+pub fn is_placeholder(s: &str) -> bool {
+    let t = s.trim().trim_matches(['"', '\'', '`']).trim();
+    match t.strip_prefix('<').and_then(|r| r.strip_suffix('>')) {
+        Some(inner) => !inner.contains(['<', '>']),
+        None => false,
+    }
 }
 
 /// At most `max` characters, cut at the last space before the limit when there is one.
