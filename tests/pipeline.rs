@@ -324,6 +324,22 @@ fn every_config_file_parses_and_names_a_model_for_each_role_it_uses() {
                 continue;
             }
             cfg.check_roles(&p).unwrap_or_else(|e| panic!("{e}"));
+            // The paper's loop (issue 15 item 5) in every shipped experiment but the local
+            // SmolLM2 ones, which keep the loop their results row was measured with.
+            let name = p.file_name().unwrap().to_str().unwrap();
+            if cfg.run.mode == flexvln::run::config::RunMode::Flexvln && !name.contains("local_smollm2") {
+                assert!(
+                    cfg.run.max_steps.is_none_or(|m| m >= 50),
+                    "{name}: run.max_steps = {:?} cuts the paper's 10 x 5 moves",
+                    cfg.run.max_steps
+                );
+                assert!(!cfg.follower.face_direction, "{name}: follower.face_direction");
+                assert_eq!(
+                    cfg.locator.tie_break,
+                    flexvln::agents::flexvln::locator::config::TieBreak::MostViews,
+                    "{name}: locator.tie_break"
+                );
+            }
             n += 1;
         }
     }
