@@ -172,6 +172,47 @@ fn ranking_makes_sense() {
 
 #[ignore = "needs the MiniLM model and ONNX Runtime: run scripts/test.sh"]
 #[test]
+fn a_texts_vector_never_depends_on_what_else_was_ranked_or_cached_first() {
+    use flexvln::models::embedding::{rank_cached, EmbeddingCache};
+    let e = embedder("a_texts_vector_never_depends_on_what_else_was_ranked_or_cached_first").expect("the embedder");
+    // Names of different token lengths, so that a padded batch would change their vectors.
+    let objects = [
+        "bath cabinet",
+        "towel",
+        "mirror",
+        "toilet paper holder",
+        "sink",
+        "towel",
+    ];
+    let fresh = rank(e, "hand towel", &objects).unwrap();
+    // Equal names give bit-equal scores, kept in the candidates' order.
+    let towels: Vec<_> = fresh.iter().filter(|(i, _)| objects[*i] == "towel").collect();
+    assert_eq!(towels[0].1.to_bits(), towels[1].1.to_bits());
+    assert!(towels[0].0 < towels[1].0);
+    // One cache, filled by other episodes in two different orders: the same bits.
+    for warm in [
+        &["sink", "a long kitchen counter by the window"][..],
+        &["mirror", "toilet", "hand towel"][..],
+    ] {
+        let mut cache = EmbeddingCache::new(1000);
+        rank_cached(e, &mut cache, "the sofa", warm).unwrap();
+        let cached = rank_cached(e, &mut cache, "hand towel", &objects).unwrap();
+        let bits = |r: &[(usize, f32)]| r.iter().map(|(i, s)| (*i, s.to_bits())).collect::<Vec<_>>();
+        assert_eq!(bits(&cached), bits(&fresh), "warmed with {warm:?}");
+        // Each distinct text embedded once.
+        let again = cache.misses();
+        rank_cached(e, &mut cache, "hand towel", &objects).unwrap();
+        assert_eq!(cache.misses(), again, "a second ask embeds nothing");
+    }
+    // Full, it starts again: still the same bits.
+    let mut tiny = EmbeddingCache::new(2);
+    let r = rank_cached(e, &mut tiny, "hand towel", &objects).unwrap();
+    assert_eq!(r, fresh);
+    assert!(tiny.len() <= 2);
+}
+
+#[ignore = "needs the MiniLM model and ONNX Runtime: run scripts/test.sh"]
+#[test]
 fn embedder_is_send_and_sync_and_threads_are_configurable() {
     fn assert_send_sync<T: Send + Sync>() {}
     assert_send_sync::<TextEmbedder>();

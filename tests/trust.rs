@@ -747,9 +747,11 @@ fn the_manifest_stores_absolute_paths_so_resume_works_from_any_directory() {
 #[test]
 fn the_same_episodes_send_the_same_requests_at_any_concurrency_and_a_killed_run_replays_from_the_cache() {
     let dir = tempfile::tempdir().unwrap();
-    // One episode per scan: the run-wide position memo (issue 15 item 2, branch fidelity)
-    // still feeds move descriptions within a scan.
-    let data = toy_root(dir.path(), 12, 1);
+    // Three episodes per scan, so that episodes share viewpoints: what one episode learnt
+    // (a memoised observation, a position) must not change what another sends. (The
+    // run-wide position memo used to feed the moves' `facing toward {scene}`; the scene
+    // phrase now comes from the house regions, a function of the viewpoint and heading.)
+    let data = toy_root(dir.path(), 4, 3);
     let bodies = |server: &MockServer| -> BTreeSet<String> {
         server.requests().into_iter().map(|r| r.body.to_string()).collect()
     };

@@ -7,7 +7,11 @@ use actix::prelude::*;
 use std::sync::Arc;
 
 use crate::actors::supervision::{guarded, supervised_basics, ModelError};
-use crate::models::embedding::TextEmbedder;
+use crate::models::embedding::{EmbeddingCache, TextEmbedder};
+
+/// Texts whose embeddings the locator keeps: a split's object names and target phrases
+/// (REVERIE val_unseen: a few thousand), at 1.5 KiB each.
+const CACHE_TEXTS: usize = 100_000;
 
 /// Loads the embedding model; called at start and after every restart.
 pub type EmbedderFactory = Arc<dyn Fn() -> Result<Arc<TextEmbedder>, String> + Send + Sync>;
@@ -15,6 +19,9 @@ pub type EmbedderFactory = Arc<dyn Fn() -> Result<Arc<TextEmbedder>, String> + S
 pub struct LocatorActor {
     factory: EmbedderFactory,
     embedder: Result<Arc<TextEmbedder>, String>,
+    /// Object names repeat across episodes: each is embedded once per run (alone, so the
+    /// cached vector is the one any episode would have got).
+    cache: EmbeddingCache,
     restarts: u32,
 }
 
@@ -25,6 +32,7 @@ impl LocatorActor {
         Supervisor::start_in_arbiter(&arbiter.handle(), move |_| LocatorActor {
             embedder: factory(),
             factory,
+            cache: EmbeddingCache::new(CACHE_TEXTS),
             restarts: 0,
         })
     }
@@ -41,6 +49,7 @@ impl Supervised for LocatorActor {
     fn restarting(&mut self, _: &mut Self::Context) {
         self.restarts += 1;
         self.embedder = (self.factory)();
+        self.cache = EmbeddingCache::new(CACHE_TEXTS);
     }
 }
 
@@ -56,9 +65,11 @@ impl Handler<Rank> for LocatorActor {
     type Result = Result<Vec<(usize, f32)>, ModelError>;
     fn handle(&mut self, m: Rank, ctx: &mut Self::Context) -> Self::Result {
         let emb = self.embedder.clone().map_err(ModelError::Failed)?;
+        let cache = &mut self.cache;
         guarded("locator", ctx, move || {
             let names: Vec<&str> = m.candidates.iter().map(String::as_str).collect();
-            crate::models::embedding::rank(&emb, &m.target, &names).map_err(|e| ModelError::Failed(e.to_string()))
+            crate::models::embedding::rank_cached(&emb, cache, &m.target, &names)
+                .map_err(|e| ModelError::Failed(e.to_string()))
         })
     }
 }

@@ -2,7 +2,14 @@
 //!
 //! The Object Locator ranks the object names annotated at the agent's final viewpoint
 //! ("bath cabinet", "toilet paper", ...) by cosine similarity to the target phrase the LLM
-//! extracted from the instruction: [`rank`].
+//! extracted from the instruction: [`rank`], or [`rank_cached`] with an [`EmbeddingCache`]
+//! (the locator actor's: object names repeat across a split's episodes).
+//!
+//! Each text is embedded alone (a batch of one), never padded into a batch with others: a
+//! batch's shape may change the kernels' summation order and so the last bits of a vector
+//! (not seen with this model and runtime on this machine's CPU, but nothing promises it), and
+//! the vector of "chair" must not depend on the episode that asked for it first (the cache)
+//! or on what it was ranked with (a near-tie would then flip with scheduling).
 //!
 //! An embedding is made as sentence-transformers makes it for all-MiniLM-L6-v2: WordPiece
 //! tokens ([`super::wordpiece`]), the transformer's `last_hidden_state`, mean pooling over the
@@ -23,8 +30,9 @@
 //! `<models root>/onnxruntime/libonnxruntime.so.1.31.1`; a missing or unloadable library is
 //! an [`EmbeddingError::Runtime`], never a panic.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use ndarray::Array2;
 use ort::session::Session;
@@ -354,21 +362,79 @@ pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
 
 /// Ranks candidate object names by similarity to the target phrase; returns
 /// `(index into candidates, cosine score)`, best first (ties keep the candidates' order).
+/// Each text is embedded alone (see the module docs); [`rank_cached`] gives the same scores.
 pub fn rank(embedder: &TextEmbedder, target: &str, candidates: &[&str]) -> Result<Vec<(usize, f32)>, EmbeddingError> {
+    rank_cached(
+        embedder,
+        &mut EmbeddingCache::new(candidates.len() + 1),
+        target,
+        candidates,
+    )
+}
+
+/// [`rank`], embedding only the texts `cache` does not hold yet.
+pub fn rank_cached(
+    embedder: &TextEmbedder,
+    cache: &mut EmbeddingCache,
+    target: &str,
+    candidates: &[&str],
+) -> Result<Vec<(usize, f32)>, EmbeddingError> {
     if candidates.is_empty() {
         return Ok(Vec::new());
     }
-    let mut texts = Vec::with_capacity(candidates.len() + 1);
-    texts.push(target);
-    texts.extend_from_slice(candidates);
-    let vecs = embedder.embed(&texts)?;
-    let mut scored: Vec<(usize, f32)> = vecs[1..]
-        .iter()
-        .enumerate()
-        .map(|(i, v)| (i, cosine(&vecs[0], v)))
-        .collect();
+    let t = cache.get(embedder, target)?;
+    let mut scored = Vec::with_capacity(candidates.len());
+    for (i, c) in candidates.iter().enumerate() {
+        scored.push((i, cosine(&t, &cache.get(embedder, c)?)));
+    }
+    // Stable: equal scores (equal names give bit-equal vectors) keep the candidates' order.
     scored.sort_by(|a, b| b.1.total_cmp(&a.1));
     Ok(scored)
+}
+
+/// Embeddings of single texts, each made alone, kept for the next ask; at most `max` texts
+/// (then it starts again empty: a bound on memory, never on correctness).
+pub struct EmbeddingCache {
+    map: HashMap<String, Arc<[f32]>>,
+    max: usize,
+    misses: u64,
+}
+
+impl EmbeddingCache {
+    pub fn new(max: usize) -> EmbeddingCache {
+        EmbeddingCache {
+            map: HashMap::new(),
+            max: max.max(1),
+            misses: 0,
+        }
+    }
+
+    /// `text`'s embedding, made now if not held.
+    pub fn get(&mut self, embedder: &TextEmbedder, text: &str) -> Result<Arc<[f32]>, EmbeddingError> {
+        if let Some(v) = self.map.get(text) {
+            return Ok(v.clone());
+        }
+        let v: Arc<[f32]> = embedder.embed_one(text)?.into();
+        if self.map.len() >= self.max {
+            self.map.clear();
+        }
+        self.misses += 1;
+        self.map.insert(text.to_string(), v.clone());
+        Ok(v)
+    }
+
+    /// Texts embedded so far (the misses).
+    pub fn misses(&self) -> u64 {
+        self.misses
+    }
+
+    pub fn len(&self) -> usize {
+        self.map.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.map.is_empty()
+    }
 }
 
 #[cfg(test)]
