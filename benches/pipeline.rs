@@ -4,6 +4,11 @@
 //! their sequential LLM calls × 1 s, divided by the concurrency), their ratio, and the eval
 //! process's peak memory. Targets: ratio ≥ 0.9; ≤ 1 GiB at 512.
 //!
+//! It also prints the schedule bound: the episodes started in the order the run started
+//! them, each taking its calls × 1 s, `concurrency` at a time, with no time between calls.
+//! The last wave's long episodes keep that above the ideal bound whatever the harness does;
+//! wall / schedule bound is the harness's own overhead.
+//!
 //! Run: `cargo bench --bench pipeline` (about 5 minutes; `FLEXVLN_BENCH_EPISODES=N` for fewer).
 
 use std::collections::HashMap;
@@ -66,26 +71,48 @@ fn main() {
             .last()
             .and_then(|l| l.trim().parse().ok())
             .unwrap_or(f64::NAN);
-        // Σ critical paths: every call of an episode is sequential.
-        let mut calls: HashMap<String, u64> = HashMap::new();
+        // Σ critical paths: every call of an episode is sequential. An episode starts at its
+        // first call (the reply's time less its latency).
+        let mut calls: HashMap<String, (u64, f64)> = HashMap::new();
         for line in std::fs::read_to_string(out.join("ledger.jsonl")).unwrap().lines() {
             let v: serde_json::Value = serde_json::from_str(line).unwrap();
             if !v["cache_hit"].as_bool().unwrap_or(false) {
-                *calls
+                let start = v["ts_ms"].as_f64().unwrap_or(0.0) - v["latency_ms"].as_f64().unwrap_or(0.0);
+                let e = calls
                     .entry(v["episode_id"].as_str().unwrap_or("").to_string())
-                    .or_default() += 1;
+                    .or_insert((0, f64::INFINITY));
+                e.0 += 1;
+                e.1 = e.1.min(start);
             }
         }
         let episodes = calls.len();
-        let critical: f64 = calls.values().map(|&c| c as f64 * latency_s).sum();
+        let critical: f64 = calls.values().map(|&(c, _)| c as f64 * latency_s).sum();
         let bound = critical / concurrency as f64;
+        let schedule = schedule_bound(&calls, concurrency, latency_s);
         println!(
-            "concurrency {concurrency}: {episodes} episodes, {} calls, wall {wall:.1} s, ideal bound {bound:.1} s, ratio {:.3} (target >= 0.9), peak memory {:.0} MiB (target <= 1024 at 512)",
-            calls.values().sum::<u64>(),
+            "concurrency {concurrency}: {episodes} episodes, {} calls, wall {wall:.1} s, ideal bound {bound:.1} s, ratio {:.3} (target >= 0.9), schedule bound {schedule:.1} s (ratio {:.3}), peak memory {:.0} MiB (target <= 1024 at 512)",
+            calls.values().map(|&(c, _)| c).sum::<u64>(),
             bound / wall,
+            schedule / wall,
             peak_kb / 1024.0
         );
     }
     let _ = mock.kill();
     let _ = mock.wait();
+}
+
+/// The makespan of the episodes started in their start order, each `calls × latency` long,
+/// `concurrency` at a time, with no gap between calls: the best any harness can do with that
+/// order.
+fn schedule_bound(calls: &HashMap<String, (u64, f64)>, concurrency: usize, latency_s: f64) -> f64 {
+    use std::cmp::Reverse;
+    let mut order: Vec<&(u64, f64)> = calls.values().collect();
+    order.sort_by(|a, b| a.1.total_cmp(&b.1));
+    // Slots' free times in microseconds (integers for the heap).
+    let mut free: std::collections::BinaryHeap<Reverse<u64>> = (0..concurrency.max(1)).map(|_| Reverse(0)).collect();
+    for &(c, _) in order {
+        let Reverse(t) = free.pop().unwrap_or(Reverse(0));
+        free.push(Reverse(t + (c as f64 * latency_s * 1e6) as u64));
+    }
+    free.into_iter().map(|Reverse(t)| t).max().unwrap_or(0) as f64 / 1e6
 }
