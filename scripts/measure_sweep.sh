@@ -25,9 +25,10 @@ s = tomllib.loads(sweep.read_text())
 runs = []
 for r in s["runs"]:
     src = (sweep.parent / r["config"]).resolve()
-    models = "gpt4o" if "gpt4o.toml" in r["config"] else "gpt4o-mini"
-    (out / f"{r['name']}.toml").write_text(
-        f'extends = "{src}"\n[llm.models.{models}]\nrpm = 1000000\ntpm = 1000000000\n')
+    # Every run has gpt4o-mini (the other roles); Table X's planner run adds gpt4o.
+    models = ["gpt4o-mini"] + (["gpt4o"] if "gpt4o.toml" in r["config"] else [])
+    raised = "".join(f"[llm.models.{m}]\nrpm = 1000000\ntpm = 1000000000\n" for m in models)
+    (out / f"{r['name']}.toml").write_text(f'extends = "{src}"\n{raised}')
     runs.append(f'[[runs]]\nname = "{r["name"]}"\nconfig = "{r["name"]}.toml"\n')
 (out / "sweep.toml").write_text(
     '[sweep]\nname = "ablations"\nconcurrency = 64\n[set]\n"run.subset" = "ablation100"\n' + "".join(runs))

@@ -671,6 +671,17 @@ fn placeholder_first(b: &Value) -> String {
 }
 
 #[test]
+fn the_structured_summary_prompt_shows_no_placeholder_to_copy() {
+    // With `{"history": "<the updated history>"}` in the prompt, SmolLM2 under the JSON
+    // grammar copied the placeholder in every episode (refused three times: the episode
+    // ended with an error at its first summary).
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("prompts/navgpt/summary_system_json.txt");
+    let text = std::fs::read_to_string(p).unwrap();
+    assert!(!text.contains('<') && !text.contains('>'), "{text}");
+    assert!(text.contains("\"history\""), "{text}");
+}
+
+#[test]
 fn a_summary_that_only_repeats_the_placeholder_is_reasked() {
     let toy = Toy::new(placeholder_first);
     let s = toy.eval("[navgpt]\nmax_steps = 3\n", &["1_7_0"], "run");

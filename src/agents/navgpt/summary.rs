@@ -7,8 +7,10 @@
 //! The reply is `History: <the updated history>` (the label may be left out) or, in
 //! structured mode, `{"history": "..."}`; an empty one is re-asked, and so is one that only
 //! repeats the format's placeholder (`<the updated history>`, any `<…>` alone): SmolLM2
-//! wrote that every time, it parsed as a history, and the history never grew. A summary
-//! longer than `navgpt.summary_chars` is cut at a word.
+//! wrote that every time, it parsed as a history, and the history never grew. (The JSON
+//! prompt names the field instead of showing a placeholder: with one, SmolLM2 under the
+//! grammar copied it even when re-asked.) A summary longer than `navgpt.summary_chars` is
+//! cut at a word.
 //!
 //! With `navgpt.history = "template"` (the public code's default) no LLM is asked: the
 //! step's summary is [`template`], the move and the new viewpoint's position in a fixed
