@@ -104,23 +104,13 @@ impl Handler<Follow> for FollowerActor {
         let (graphs, objects) = (self.graphs.clone(), self.objects.clone());
         let model = &mut self.model;
         match std::panic::catch_unwind(AssertUnwindSafe(|| {
-            let g = graphs
-                .get(&m.scan)
-                .ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
-            let objects_at = |n: NodeIx| objects.visible_names(&m.scan, g.id(n));
-            let input = FollowerInput {
-                scan: &m.scan,
-                graph: g,
-                current: m.current,
-                heading: m.heading,
-                guidance: &m.guidance,
-                guidance_start: m.guidance_start,
-                kind: m.kind,
-                moves: m.moves,
-                visited: &m.visited,
-                objects_at: &objects_at,
+            let objects_at = |n: NodeIx| {
+                graphs
+                    .get(&m.scan)
+                    .map(|g| objects.visible_names(&m.scan, g.id(n)))
+                    .unwrap_or_default()
             };
-            model.propose(&input).map_err(ModelError::Failed)
+            propose_step(model.as_mut(), &graphs, &m, &objects_at)
         })) {
             Ok(r) => r,
             Err(_) => {
@@ -129,6 +119,31 @@ impl Handler<Follow> for FollowerActor {
             }
         }
     }
+}
+
+/// One step of `model` for `m`, on the graph of `m.scan` (an error if the run has none).
+fn propose_step(
+    model: &mut dyn Follower,
+    graphs: &HashMap<String, Arc<NavGraph>>,
+    m: &Follow,
+    objects_at: &dyn Fn(NodeIx) -> Vec<String>,
+) -> Result<Proposal, ModelError> {
+    let g = graphs
+        .get(&m.scan)
+        .ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
+    let input = FollowerInput {
+        scan: &m.scan,
+        graph: g,
+        current: m.current,
+        heading: m.heading,
+        guidance: &m.guidance,
+        guidance_start: m.guidance_start,
+        kind: m.kind,
+        moves: m.moves,
+        visited: &m.visited,
+        objects_at,
+    };
+    model.propose(&input).map_err(ModelError::Failed)
 }
 
 supervised_basics!(FollowerActor, "follower");
@@ -185,23 +200,7 @@ impl Handler<Follow> for OnnxFollowerActor {
             Err(e) => return Err(ModelError::Failed(e.clone())),
         };
         let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            let g = graphs
-                .get(&m.scan)
-                .ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
-            let nothing = |_| Vec::new();
-            let input = FollowerInput {
-                scan: &m.scan,
-                graph: g,
-                current: m.current,
-                heading: m.heading,
-                guidance: &m.guidance,
-                guidance_start: m.guidance_start,
-                kind: m.kind,
-                moves: m.moves,
-                visited: &m.visited,
-                objects_at: &nothing,
-            };
-            model.propose(&input).map_err(ModelError::Failed)
+            propose_step(model.as_mut(), &graphs, &m, &|_| Vec::new())
         }));
         r.unwrap_or_else(|_| Err(self.crashed()))
     }
