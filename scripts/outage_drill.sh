@@ -40,12 +40,16 @@ trap stop_mock EXIT
 # no client-side rate limit (the mock has none).
 sed -e '/^rpm = /d' -e '/^tpm = /d' -e "s|^model = \"gpt-4o-mini\"|model = \"gpt-4o-mini\"\nbase_url = \"$url\"|" \
     -e 's|^mode = "read-write"|mode = "off"|' \
-    "$(dirname "$0")/../configs/reverie_val_unseen_gpt4o_mini.toml" >"$work/exp.toml"
+    "$(dirname "$0")/../configs/reverie_val_unseen_gpt4o_mini_openai.toml" >"$work/exp.toml"
+# (The `_openai` file: every role on GPT-4o-mini, one file with no `extends`. The paper
+# config extends it by a relative path and names vLLM servers for two roles.)
+grep -q '^extends' "$work/exp.toml" && { echo "the drill's config must not extend another file" >&2; exit 1; }
 export OPENAI_API_KEY=mock
 
 start_mock
 t0=$(date +%s)
-"$bin" eval --config "$work/exp.toml" --out "$work/reference" "$@" >"$work/reference.out" 2>"$work/reference.err"
+"$bin" eval --config "$work/exp.toml" --out "$work/reference" "$@" >"$work/reference.out" 2>"$work/reference.err" \
+    || { echo "reference run failed: $(tail -n 3 "$work/reference.err")" >&2; exit 1; }
 echo "reference: exit 0 in $(($(date +%s) - t0)) s"
 
 # The same run; the endpoint goes away once a third of the episodes are recorded, and comes
