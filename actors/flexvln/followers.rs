@@ -104,13 +104,9 @@ impl Handler<Follow> for FollowerActor {
         let (graphs, objects) = (self.graphs.clone(), self.objects.clone());
         let model = &mut self.model;
         match std::panic::catch_unwind(AssertUnwindSafe(|| {
-            let objects_at = |n: NodeIx| {
-                graphs
-                    .get(&m.scan)
-                    .map(|g| objects.visible_names(&m.scan, g.id(n)))
-                    .unwrap_or_default()
-            };
-            propose_step(model.as_mut(), &graphs, &m, &objects_at)
+            propose_step(model.as_mut(), &graphs, &m, &|g, n| {
+                objects.visible_names(&m.scan, g.id(n))
+            })
         })) {
             Ok(r) => r,
             Err(_) => {
@@ -121,16 +117,18 @@ impl Handler<Follow> for FollowerActor {
     }
 }
 
-/// One step of `model` for `m`, on the graph of `m.scan` (an error if the run has none).
+/// One step of `model` for `m`, on the graph of `m.scan` (an error if the run has none);
+/// `objects_at` names the objects near a viewpoint of that graph.
 fn propose_step(
     model: &mut dyn Follower,
     graphs: &HashMap<String, Arc<NavGraph>>,
     m: &Follow,
-    objects_at: &dyn Fn(NodeIx) -> Vec<String>,
+    objects_at: &dyn Fn(&NavGraph, NodeIx) -> Vec<String>,
 ) -> Result<Proposal, ModelError> {
     let g = graphs
         .get(&m.scan)
         .ok_or_else(|| ModelError::Failed(format!("no graph for scan {}", m.scan)))?;
+    let objects_at = |n: NodeIx| objects_at(g, n);
     let input = FollowerInput {
         scan: &m.scan,
         graph: g,
@@ -141,7 +139,7 @@ fn propose_step(
         kind: m.kind,
         moves: m.moves,
         visited: &m.visited,
-        objects_at,
+        objects_at: &objects_at,
     };
     model.propose(&input).map_err(ModelError::Failed)
 }
@@ -200,7 +198,7 @@ impl Handler<Follow> for OnnxFollowerActor {
             Err(e) => return Err(ModelError::Failed(e.clone())),
         };
         let r = std::panic::catch_unwind(AssertUnwindSafe(|| {
-            propose_step(model.as_mut(), &graphs, &m, &|_| Vec::new())
+            propose_step(model.as_mut(), &graphs, &m, &|_, _| Vec::new())
         }));
         r.unwrap_or_else(|_| Err(self.crashed()))
     }
