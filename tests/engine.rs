@@ -406,3 +406,150 @@ fn a_spawned_engine_dies_with_a_flexvln_killed_by_sigkill() {
         "the engine log sits next to the ledger"
     );
 }
+
+fn sha256_of(p: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    hex::encode(Sha256::digest(std::fs::read(p).unwrap()))
+}
+
+/// A copy of the engine binary at `to`; `extra` bytes appended make it another build that
+/// still runs (an ELF loader ignores trailing bytes). Written to a temporary file and renamed,
+/// as `scripts/setup_llm.sh` installs a build, so a running copy is never written to.
+fn engine_copy(m: &ModelConfig, to: &Path, extra: &[u8]) {
+    let mut bytes = std::fs::read(flexvln::llm::engine::find_binary("smol", &m.engine).unwrap()).unwrap();
+    bytes.extend_from_slice(extra);
+    let part = to.with_extension("part");
+    std::fs::write(&part, bytes).unwrap();
+    std::fs::set_permissions(&part, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+    std::fs::rename(&part, to).unwrap();
+}
+
+#[ignore = "needs llama-server and SmolLM2: run scripts/test.sh"]
+#[test]
+fn a_cached_reply_is_served_only_to_the_same_engine_build_and_model_file() {
+    let mut m = smollm2("engine identity cache");
+    let dir = tempfile::tempdir().unwrap();
+    let (bin_a, bin_b) = (dir.path().join("server-a"), dir.path().join("server-b"));
+    engine_copy(&m, &bin_a, b"");
+    engine_copy(&m, &bin_b, b"\0another build");
+    m.engine.parallel = 1;
+    m.max_in_flight = 1;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let cache_dir = dir.path().join("cache");
+    // One call through a gateway on the engine built from `binary`, with a shared read-write cache.
+    let ask = |binary: &Path| -> (bool, String) {
+        let mut m = m.clone();
+        m.engine.binary = Some(binary.to_path_buf());
+        let engine = Arc::new(LocalEngine::start("smol", &m, dir.path()).unwrap());
+        let cfg = llm_config(m);
+        let reply = rt.block_on(async {
+            let gw = Gateway::build(
+                &cfg,
+                Arc::new(ResponseCache::new(CacheMode::ReadWrite, cache_dir.clone())),
+                Arc::new(Ledger::open("t", None).unwrap()),
+                &GatewayOptions {
+                    engines: Engines::from_engines([engine.clone()]),
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+            gw.chat(ChatRequest::new("smol", "test", vec![Message::user("Name one room of a house.")]))
+                .await
+                .unwrap()
+        });
+        engine.stop();
+        (reply.cache_hit, engine.identity().engine_sha256.clone())
+    };
+    let (hit, id_a) = ask(&bin_a);
+    assert!(!hit, "the first call is a miss");
+    assert_eq!(id_a, sha256_of(&bin_a));
+    assert!(ask(&bin_a).0, "the same build reads its own reply back");
+    let (hit, id_b) = ask(&bin_b);
+    assert!(!hit, "another build of the engine is asked, not served the first build's reply");
+    assert_ne!(id_a, id_b);
+    assert!(ask(&bin_b).0);
+}
+
+#[ignore = "needs llama-server and SmolLM2: run scripts/test.sh"]
+#[test]
+fn an_engine_whose_binary_was_replaced_is_not_restarted_into_the_new_build() {
+    let mut m = smollm2("engine replaced");
+    let dir = tempfile::tempdir().unwrap();
+    let bin = dir.path().join("llama-server");
+    engine_copy(&m, &bin, b"");
+    m.engine.binary = Some(bin.clone());
+    let engine = LocalEngine::start("smol", &m, dir.path()).unwrap();
+    let st = engine.status();
+    // A rebuild installed while the run goes, then the engine crashes.
+    engine_copy(&m, &bin, b"\0rebuilt");
+    sigkill(st.pid.unwrap());
+    let after = engine.wait_generation(st.generation, Duration::from_secs(10));
+    assert!(
+        matches!(&after.phase, EnginePhase::Failed(msg) if msg.contains("the llama-server binary changed since it started")),
+        "{after:?}"
+    );
+    assert_eq!(after.generation, st.generation, "no process of the new build was started");
+}
+
+#[ignore = "needs the shared data, the models and llama-server: run scripts/test.sh"]
+#[test]
+fn a_run_records_its_engine_by_hash_and_a_resume_with_another_build_is_refused() {
+    let m = smollm2("engine identity manifest");
+    let data = crate::support::shared_data();
+    let server = flexvln::llm::mock::MockServer::spawn(flexvln::llm::mock::MockConfig {
+        responder: flexvln::llm::mock::Responder::from_fn(crate::pipeline::polite),
+        ..Default::default()
+    })
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let bin = dir.path().join("llama-server");
+    engine_copy(&m, &bin, b"");
+    // The roles call the mock; the spawned model is started with the run and described in
+    // its manifest whether or not a role calls it.
+    let config = dir.path().join("exp.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[llm.models.m]\nbase_url = \"{}\"\nmodel = \"mock-model\"\n\
+             [llm.models.smol]\nprovider = \"llama-server\"\nspawn = true\nmodel_path = \"{GGUF}\"\nmodel = \"SmolLM2-135M-Instruct\"\ntokenizer = \"estimate\"\n\
+             [llm.models.smol.engine]\nparallel = 1\nctx_size = 2048\nthreads = 1\n\
+             [llm.roles]\nplanner = \"m\"\nverifier = \"m\"\narbiter = \"m\"\nlocator = \"m\"\nperception = \"m\"\n\
+             [llm.cache]\nmode = \"off\"\n[locator]\nranker = \"none\"\n[run]\ndataset = \"reverie\"\nsplit = \"val_unseen\"\nconcurrency = 2\n",
+            server.base_url()
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("run");
+    let flexvln = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_flexvln"))
+            .args(["--data-dir", data.to_str().unwrap()])
+            .args(args)
+            .env("FLEXVLN_LLAMA_SERVER", &bin)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let o = flexvln(&["eval", "--config", config.to_str().unwrap(), "--limit", "2", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let smol = &manifest["models"]["smol"];
+    assert_eq!(smol["engine_sha256"], sha256_of(&bin).as_str(), "{smol}");
+    assert_eq!(
+        smol["model_sha256"],
+        sha256_of(&flexvln::llm::engine::resolve_model_path(Path::new(GGUF))).as_str()
+    );
+    assert!(manifest["models"]["m"].get("engine_sha256").is_none(), "a remote model has no engine");
+    // Another build at the same path: the resume names the field and refuses.
+    engine_copy(&m, &bin, b"\0rebuilt");
+    let o = flexvln(&["eval", "--resume", out.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(err.contains("resume refused") && err.contains("smol.engine_sha256"), "{err}");
+    // The build the run started with resumes (nothing left to run).
+    engine_copy(&m, &bin, b"");
+    let o = flexvln(&["eval", "--resume", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -1,6 +1,7 @@
 //! The content-addressed response cache.
 //!
-//! Key = SHA-256 of the canonical request: schema version, provider model name, messages
+//! Key = SHA-256 of the canonical request: schema version, provider model name (for a spawned
+//! engine also its binary's and model file's SHA-256, see [`super::engine::EngineIdentity`]), messages
 //! (images by content hash), temperature, max_tokens, response_format, the reply schema when
 //! there is one, the prompt-template hash, and the sample index when temperature > 0. Entries live at
 //! `<dir>/<key[0..2]>/<key>.json`. Only successful replies are stored; API keys and headers

@@ -19,6 +19,14 @@
 //!   group with `PR_SET_PDEATHSIG = SIGKILL`, tied to the supervising thread, so even a
 //!   flexvln killed with SIGKILL leaves no engine behind.
 //!
+//! - **identity**: what the engine's replies depend on besides the request is its model file
+//!   and its binary, so [`EngineIdentity`] names both by SHA-256. The run manifest records it
+//!   (a resume with another build or another file is refused), the response cache keys on it
+//!   (one build's reply is never served as another's: the same source compiled for other CPU
+//!   instructions rounds differently, and greedy decoding can then choose other tokens), and
+//!   a restart after a crash checks it (a binary replaced while the run goes fails the engine
+//!   instead of mixing two builds in one run).
+//!
 //! The engine's stdout and stderr are appended to a log file (`engine-<key>.log` in the run
 //! directory for `flexvln eval`); its last lines are quoted in start-up errors.
 //!
@@ -131,6 +139,13 @@ pub enum EngineError {
         binary: String,
         message: String,
     },
+    #[error("model `{key}`: cannot read {what} {path} to identify the engine: {message}")]
+    Identity {
+        key: String,
+        what: String,
+        path: String,
+        message: String,
+    },
     #[error("model `{key}`: the local engine did not start: {message} (log: {log}){tail}")]
     Startup {
         key: String,
@@ -184,6 +199,9 @@ impl Shared {
 struct Spec {
     key: String,
     binary: PathBuf,
+    model: PathBuf,
+    /// What the first start ran; a restart must run the same.
+    identity: EngineIdentity,
     args: Vec<String>,
     log: PathBuf,
     startup_timeout: Duration,
@@ -194,6 +212,7 @@ struct Spec {
 pub struct LocalEngine {
     key: String,
     log: PathBuf,
+    identity: EngineIdentity,
     shared: Arc<Shared>,
     supervisor: Mutex<Option<std::thread::JoinHandle<()>>>,
 }
@@ -253,6 +272,62 @@ pub fn resolve_model_path(p: &Path) -> PathBuf {
     } else {
         crate::models::embedding::models_root().join(p)
     }
+}
+
+/// The content of what a spawned engine runs: its binary and its model file (see the module
+/// docs for why replies depend on both).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EngineIdentity {
+    /// SHA-256 of the `llama-server` binary.
+    pub engine_sha256: String,
+    /// SHA-256 of the model file.
+    pub model_sha256: String,
+}
+
+impl EngineIdentity {
+    /// The identity of model `key`'s engine as it would start now: the binary
+    /// [`find_binary`] finds and the model file, hashed (about 0.3 s per 100 MB).
+    pub fn of(key: &str, cfg: &ModelConfig) -> Result<EngineIdentity, EngineError> {
+        let binary = find_binary(key, &cfg.engine)?;
+        let model = resolve_model_path(cfg.model_path.as_deref().unwrap_or(Path::new("")));
+        Self::of_files(key, &binary, &model)
+    }
+
+    fn of_files(key: &str, binary: &Path, model: &Path) -> Result<EngineIdentity, EngineError> {
+        let hash = |what: &str, p: &Path| {
+            sha256_file(p).map_err(|e| EngineError::Identity {
+                key: key.into(),
+                what: what.into(),
+                path: p.display().to_string(),
+                message: e.to_string(),
+            })
+        };
+        Ok(EngineIdentity {
+            engine_sha256: hash("the llama-server binary", binary)?,
+            model_sha256: hash("the model file", model)?,
+        })
+    }
+
+    /// What the response cache keys on instead of the bare model name.
+    pub fn cache_model(&self, model: &str) -> String {
+        format!("{model}#model-sha256:{}#engine-sha256:{}", self.model_sha256, self.engine_sha256)
+    }
+}
+
+/// SHA-256 of a file, read in 1 MiB pieces (model files are gigabytes).
+fn sha256_file(p: &Path) -> std::io::Result<String> {
+    use sha2::{Digest, Sha256};
+    let mut f = std::fs::File::open(p)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(hex::encode(h.finalize()))
 }
 
 /// One thread fewer than the CPUs available (at least one). The engine's threads wait for
@@ -320,6 +395,7 @@ impl LocalEngine {
                 ),
             });
         }
+        let identity = EngineIdentity::of_files(key, &binary, &model_path)?;
         let threads = cfg.engine.threads.map(|t| t as usize).unwrap_or_else(default_threads);
         let mut args: Vec<String> = vec![
             "--model".into(),
@@ -345,6 +421,8 @@ impl LocalEngine {
         let spec = Spec {
             key: key.to_string(),
             binary,
+            model: model_path,
+            identity: identity.clone(),
             args,
             log: log_dir.join(format!("engine-{key}.log")),
             startup_timeout: Duration::from_secs_f64(cfg.engine.startup_timeout_s),
@@ -375,6 +453,7 @@ impl LocalEngine {
         let engine = LocalEngine {
             key: key.to_string(),
             log: spec.log.clone(),
+            identity,
             shared,
             supervisor: Mutex::new(Some(handle)),
         };
@@ -399,6 +478,11 @@ impl LocalEngine {
 
     pub fn log_path(&self) -> &Path {
         &self.log
+    }
+
+    /// The binary and model file this engine runs, by content.
+    pub fn identity(&self) -> &EngineIdentity {
+        &self.identity
     }
 
     pub fn status(&self) -> EngineStatus {
@@ -607,6 +691,38 @@ fn supervise(spec: Spec, shared: Arc<Shared>, first: std::sync::mpsc::Sender<Res
                 return;
             }
         };
+        // A restart runs the files the first start hashed, or none: a binary rebuilt or a
+        // model replaced while the run goes would mix two engines' replies in one run.
+        if first.is_none() {
+            match EngineIdentity::of_files(&spec.key, &spec.binary, &spec.model) {
+                Ok(now) if now == spec.identity => {}
+                Ok(now) => {
+                    let changed: Vec<&str> = [
+                        (now.engine_sha256 != spec.identity.engine_sha256).then_some("the llama-server binary"),
+                        (now.model_sha256 != spec.identity.model_sha256).then_some("the model file"),
+                    ]
+                    .into_iter()
+                    .flatten()
+                    .collect();
+                    give_up(
+                        &shared,
+                        format!(
+                            "the local engine of `{}` exited and {} changed since it started ({}, {}); not restarted, so that one run never mixes two engines (log: {})",
+                            spec.key,
+                            changed.join(" and "),
+                            spec.binary.display(),
+                            spec.model.display(),
+                            spec.log.display()
+                        ),
+                    );
+                    return;
+                }
+                Err(e) => {
+                    give_up(&shared, format!("{e}; not restarted (log: {})", spec.log.display()));
+                    return;
+                }
+            }
+        }
         let mut child = match spawn_child(&spec, port) {
             Ok(c) => c,
             Err(e) => {
@@ -744,5 +860,44 @@ impl Engines {
     /// Restarts of all engines together.
     pub fn restarts(&self) -> u32 {
         self.0.values().map(|e| e.restarts()).sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_engines_identity_is_its_files_content_and_the_cache_model_changes_with_either() {
+        let dir = tempfile::tempdir().unwrap();
+        let (bin, model) = (dir.path().join("llama-server"), dir.path().join("m.gguf"));
+        std::fs::write(&bin, b"binary v1").unwrap();
+        std::fs::write(&model, vec![7u8; 3 << 20]).unwrap();
+        let a = EngineIdentity::of_files("m", &bin, &model).unwrap();
+        use sha2::{Digest, Sha256};
+        assert_eq!(a.engine_sha256, hex::encode(Sha256::digest(b"binary v1")));
+        assert_eq!(a.model_sha256, hex::encode(Sha256::digest(vec![7u8; 3 << 20])));
+        // A moved copy is the same engine; a rebuilt binary or another model file is not.
+        let moved = dir.path().join("elsewhere");
+        std::fs::copy(&bin, &moved).unwrap();
+        assert_eq!(EngineIdentity::of_files("m", &moved, &model).unwrap(), a);
+        std::fs::write(&bin, b"binary v2").unwrap();
+        let b = EngineIdentity::of_files("m", &bin, &model).unwrap();
+        assert_ne!(b.cache_model("SmolLM2"), a.cache_model("SmolLM2"));
+        std::fs::write(&model, vec![8u8; 3 << 20]).unwrap();
+        let c = EngineIdentity::of_files("m", &bin, &model).unwrap();
+        assert_ne!(c.cache_model("SmolLM2"), b.cache_model("SmolLM2"));
+        assert!(a.cache_model("SmolLM2").starts_with("SmolLM2#"));
+    }
+
+    #[test]
+    fn an_unreadable_model_file_is_an_error_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let bin = dir.path().join("llama-server");
+        std::fs::write(&bin, b"x").unwrap();
+        let missing = dir.path().join("absent.gguf");
+        let e = EngineIdentity::of_files("smol", &bin, &missing).unwrap_err();
+        let text = e.to_string();
+        assert!(text.contains("model `smol`") && text.contains("the model file") && text.contains("absent.gguf"), "{text}");
     }
 }

@@ -356,7 +356,12 @@ impl Gateway {
 
         // 1. Cache. A miss claims the key until this call ends: identical calls made
         // meanwhile wait for its entry instead of paying for it again.
-        let key = cache::key_of(&cache::canonical(&req, &m.cfg.model, temperature, max_tokens));
+        // A spawned engine's replies are its build's and its model file's: the key says which.
+        let cache_model = match &m.engine {
+            Some(e) => e.identity().cache_model(&m.cfg.model),
+            None => m.cfg.model.clone(),
+        };
+        let key = cache::key_of(&cache::canonical(&req, &cache_model, temperature, max_tokens));
         let _claim = match inner.cache.lookup(&key).await {
             cache::Lookup::Miss(claim) => claim,
             cache::Lookup::Hit(hit) => {

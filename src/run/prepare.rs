@@ -435,12 +435,7 @@ pub fn prepare(
         // Keys inside base URLs never reach the run directory.
         config: serde_json::to_value(&shown_config).unwrap_or_default(),
         prompts: shared.prompts.hashes_where(|name| config.agent().reads_prompt(name)),
-        models: config
-            .llm
-            .models
-            .iter()
-            .map(|(k, m)| (k.clone(), m.describe()))
-            .collect(),
+        models: describe_models(&config.llm)?,
         git_revision: Some(crate::GIT_REVISION.to_string()),
         dataset: kind.name().to_string(),
         split: config.run.split.clone(),
@@ -505,6 +500,23 @@ pub fn prepare(
             Err(e)
         }
     }
+}
+
+/// The manifest's `models`: each model as [`crate::llm::config::ModelConfig::describe`] says,
+/// and for a spawned engine the SHA-256 of its binary and model file, so that a resume or a
+/// merge with another build or another file is refused (their replies differ).
+fn describe_models(llm: &crate::llm::LlmConfig) -> Result<serde_json::Map<String, serde_json::Value>, EvalError> {
+    let mut out = serde_json::Map::new();
+    for (k, m) in &llm.models {
+        let mut d = m.describe();
+        if m.spawn {
+            let id = crate::llm::engine::EngineIdentity::of(k, m)?;
+            d["engine_sha256"] = id.engine_sha256.into();
+            d["model_sha256"] = id.model_sha256.into();
+        }
+        out.insert(k.clone(), d);
+    }
+    Ok(out)
 }
 
 /// `--resume`: the run's manifest must describe the same experiment and selection; the

@@ -178,7 +178,12 @@ impl Manifest {
             out.push(format!("prompts ({})", changed.join(", ")));
         }
         if self.models != other.models {
-            out.push("models".to_string());
+            let fields = config_differences(&Value::Object(self.models.clone()), &Value::Object(other.models.clone()));
+            if fields.is_empty() {
+                out.push("models".to_string());
+            } else {
+                out.push(format!("models ({})", fields.join("; ")));
+            }
         }
         if self.dataset != other.dataset {
             out.push(format!("dataset ({} vs {})", self.dataset, other.dataset));
