@@ -456,9 +456,13 @@ fn a_cached_reply_is_served_only_to_the_same_engine_build_and_model_file() {
                 },
             )
             .unwrap();
-            gw.chat(ChatRequest::new("smol", "test", vec![Message::user("Name one room of a house.")]))
-                .await
-                .unwrap()
+            gw.chat(ChatRequest::new(
+                "smol",
+                "test",
+                vec![Message::user("Name one room of a house.")],
+            ))
+            .await
+            .unwrap()
         });
         engine.stop();
         (reply.cache_hit, engine.identity().engine_sha256.clone())
@@ -468,7 +472,10 @@ fn a_cached_reply_is_served_only_to_the_same_engine_build_and_model_file() {
     assert_eq!(id_a, sha256_of(&bin_a));
     assert!(ask(&bin_a).0, "the same build reads its own reply back");
     let (hit, id_b) = ask(&bin_b);
-    assert!(!hit, "another build of the engine is asked, not served the first build's reply");
+    assert!(
+        !hit,
+        "another build of the engine is asked, not served the first build's reply"
+    );
     assert_ne!(id_a, id_b);
     assert!(ask(&bin_b).0);
 }
@@ -491,7 +498,10 @@ fn an_engine_whose_binary_was_replaced_is_not_restarted_into_the_new_build() {
         matches!(&after.phase, EnginePhase::Failed(msg) if msg.contains("the llama-server binary changed since it started")),
         "{after:?}"
     );
-    assert_eq!(after.generation, st.generation, "no process of the new build was started");
+    assert_eq!(
+        after.generation, st.generation,
+        "no process of the new build was started"
+    );
 }
 
 #[ignore = "needs the shared data, the models and llama-server: run scripts/test.sh"]
@@ -532,22 +542,37 @@ fn a_run_records_its_engine_by_hash_and_a_resume_with_another_build_is_refused()
             .output()
             .unwrap()
     };
-    let o = flexvln(&["eval", "--config", config.to_str().unwrap(), "--limit", "2", "--out", out.to_str().unwrap()]);
+    let o = flexvln(&[
+        "eval",
+        "--config",
+        config.to_str().unwrap(),
+        "--limit",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("manifest.json")).unwrap()).unwrap();
     let smol = &manifest["models"]["smol"];
     assert_eq!(smol["engine_sha256"], sha256_of(&bin).as_str(), "{smol}");
     assert_eq!(
         smol["model_sha256"],
         sha256_of(&flexvln::llm::engine::resolve_model_path(Path::new(GGUF))).as_str()
     );
-    assert!(manifest["models"]["m"].get("engine_sha256").is_none(), "a remote model has no engine");
+    assert!(
+        manifest["models"]["m"].get("engine_sha256").is_none(),
+        "a remote model has no engine"
+    );
     // Another build at the same path: the resume names the field and refuses.
     engine_copy(&m, &bin, b"\0rebuilt");
     let o = flexvln(&["eval", "--resume", out.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success());
-    assert!(err.contains("resume refused") && err.contains("smol.engine_sha256"), "{err}");
+    assert!(
+        err.contains("resume refused") && err.contains("smol.engine_sha256"),
+        "{err}"
+    );
     // The build the run started with resumes (nothing left to run).
     engine_copy(&m, &bin, b"");
     let o = flexvln(&["eval", "--resume", out.to_str().unwrap()]);

@@ -310,7 +310,10 @@ impl EngineIdentity {
 
     /// What the response cache keys on instead of the bare model name.
     pub fn cache_model(&self, model: &str) -> String {
-        format!("{model}#model-sha256:{}#engine-sha256:{}", self.model_sha256, self.engine_sha256)
+        format!(
+            "{model}#model-sha256:{}#engine-sha256:{}",
+            self.model_sha256, self.engine_sha256
+        )
     }
 }
 
@@ -898,6 +901,9 @@ mod tests {
         let missing = dir.path().join("absent.gguf");
         let e = EngineIdentity::of_files("smol", &bin, &missing).unwrap_err();
         let text = e.to_string();
-        assert!(text.contains("model `smol`") && text.contains("the model file") && text.contains("absent.gguf"), "{text}");
+        assert!(
+            text.contains("model `smol`") && text.contains("the model file") && text.contains("absent.gguf"),
+            "{text}"
+        );
     }
 }

@@ -178,7 +178,10 @@ impl Manifest {
             out.push(format!("prompts ({})", changed.join(", ")));
         }
         if self.models != other.models {
-            let fields = config_differences(&Value::Object(self.models.clone()), &Value::Object(other.models.clone()));
+            let fields = config_differences(
+                &Value::Object(self.models.clone()),
+                &Value::Object(other.models.clone()),
+            );
             if fields.is_empty() {
                 out.push("models".to_string());
             } else {
