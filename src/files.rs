@@ -9,6 +9,8 @@
 //!   file: atomic, and it never replaces a file that appeared meanwhile).
 //! - [`append_synced`]: one line appended and fsynced (a record survives a SIGKILL once the
 //!   call returns).
+//! - [`sha256_of`]: a file's length and SHA-256, read in pieces (the data check's sums and a
+//!   local engine's identity; model files are gigabytes).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -86,6 +88,26 @@ pub fn append_synced(file: &mut std::fs::File, line: &str) -> std::io::Result<()
     file.sync_data()
 }
 
+/// A file's length in bytes and its SHA-256 (lower-case hex), read in 1 MiB pieces so that a
+/// model file of gigabytes is never held in memory.
+pub fn sha256_of(path: &Path) -> std::io::Result<(u64, String)> {
+    use sha2::{Digest, Sha256};
+    use std::io::Read;
+    let mut f = std::fs::File::open(path)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut len = 0u64;
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+        len += n as u64;
+    }
+    Ok((len, hex::encode(h.finalize())))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,5 +129,20 @@ mod tests {
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         assert_eq!(names.len(), 2, "{names:?}");
+    }
+
+    #[test]
+    fn sha256_of_reads_past_one_piece_and_names_a_missing_file() {
+        use sha2::{Digest, Sha256};
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("model.gguf");
+        // Longer than the 1 MiB piece, and not a multiple of it.
+        let bytes: Vec<u8> = (0..(5u32 << 19) + 7).map(|i| (i % 251) as u8).collect();
+        std::fs::write(&p, &bytes).unwrap();
+        let (len, sum) = sha256_of(&p).unwrap();
+        assert_eq!(len, bytes.len() as u64);
+        assert_eq!(sum, hex::encode(Sha256::digest(&bytes)));
+        let e = sha256_of(&dir.path().join("absent.gguf")).unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::NotFound);
     }
 }

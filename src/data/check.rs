@@ -1,11 +1,9 @@
 //! `data check`: verify a data root against the manifest.
 
 use std::fmt;
-use std::io::Read;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use serde_json::{json, Value};
-use sha2::{Digest, Sha256};
 
 use super::fetch::{mismatch_reason, sum_matches};
 use super::manifest::{EntryKind, Manifest};
@@ -201,22 +199,6 @@ impl fmt::Display for CheckReport {
     }
 }
 
-fn sum_of(path: &Path) -> std::io::Result<(u64, String)> {
-    let mut f = std::fs::File::open(path)?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 16];
-    let mut n = 0u64;
-    loop {
-        let k = f.read(&mut buf)?;
-        if k == 0 {
-            break;
-        }
-        h.update(&buf[..k]);
-        n += k as u64;
-    }
-    Ok((n, hex::encode(h.finalize())))
-}
-
 /// Check the selected groups (`None`: all) of a data root.
 pub fn check(root: &DataRoot, only: Option<&[Group]>) -> CheckReport {
     let mut report = CheckReport {
@@ -246,7 +228,7 @@ pub fn check(root: &DataRoot, only: Option<&[Group]>) -> CheckReport {
                             let required = e.kind != EntryKind::LocalOnly;
                             let note = (!required).then(|| "local only: derived, not fetchable".to_string());
                             let path = e.local_path(root.path());
-                            let status = match sum_of(&path) {
+                            let status = match crate::files::sha256_of(&path) {
                                 Ok(got) if sum_matches(&got, e) => FileStatus::Ok,
                                 Ok(got) => FileStatus::Corrupt {
                                     reason: mismatch_reason(&got, e),

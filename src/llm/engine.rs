@@ -295,12 +295,14 @@ impl EngineIdentity {
 
     fn of_files(key: &str, binary: &Path, model: &Path) -> Result<EngineIdentity, EngineError> {
         let hash = |what: &str, p: &Path| {
-            sha256_file(p).map_err(|e| EngineError::Identity {
-                key: key.into(),
-                what: what.into(),
-                path: p.display().to_string(),
-                message: e.to_string(),
-            })
+            crate::files::sha256_of(p)
+                .map(|(_, sum)| sum)
+                .map_err(|e| EngineError::Identity {
+                    key: key.into(),
+                    what: what.into(),
+                    path: p.display().to_string(),
+                    message: e.to_string(),
+                })
         };
         Ok(EngineIdentity {
             engine_sha256: hash("the llama-server binary", binary)?,
@@ -315,22 +317,6 @@ impl EngineIdentity {
             self.model_sha256, self.engine_sha256
         )
     }
-}
-
-/// SHA-256 of a file, read in 1 MiB pieces (model files are gigabytes).
-fn sha256_file(p: &Path) -> std::io::Result<String> {
-    use sha2::{Digest, Sha256};
-    let mut f = std::fs::File::open(p)?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(hex::encode(h.finalize()))
 }
 
 /// One thread fewer than the CPUs available (at least one). The engine's threads wait for
