@@ -9,8 +9,16 @@
 #
 #   FLEXVLN_QUICKSTART_EPISODES=N   run N episodes instead of 5
 #   FLEXVLN_QUICKSTART_CONFIG=FILE  another experiment file (e.g. configs/reverie_val_unseen_gpt4o.toml)
-#   FLEXVLN_OUT=DIR                 the run directory (default runs/quickstart-<time>)
+#   FLEXVLN_OUT=DIR                 the run directory, which must not exist (default
+#                                   runs/quickstart-<time> in the repository); the report goes
+#                                   beside it as DIR-report.html and DIR-report.md (a command
+#                                   never writes into a run)
+#   FLEXVLN_BIN=FILE                this flexvln binary instead of the release build
+#
+# Relative FILE and DIR are taken from the directory the script is called from (FILE, when it
+# is not there, from the repository root, so `configs/...` works from anywhere).
 set -euo pipefail
+caller="$PWD"
 cd "$(dirname "$0")/.."
 LOG_NAME=quickstart
 # shellcheck source=scripts/lib.sh
@@ -18,11 +26,19 @@ LOG_NAME=quickstart
 
 episodes="${FLEXVLN_QUICKSTART_EPISODES:-5}"
 config="${FLEXVLN_QUICKSTART_CONFIG:-configs/reverie_local_smollm2.toml}"
+case "$config" in /*) ;; *) [ -e "$caller/$config" ] && config="$caller/$config" ;; esac
 export RUST_LOG="${RUST_LOG:-warn}"
 
-log "building flexvln (release)"
-cargo build --release --locked
-bin="${CARGO_TARGET_DIR:-target}/release/flexvln"
+if [ -n "${FLEXVLN_BIN:-}" ]; then
+    bin="$FLEXVLN_BIN"
+    case "$bin" in /*) ;; *) bin="$caller/$bin" ;; esac
+    [ -x "$bin" ] || die "FLEXVLN_BIN=$FLEXVLN_BIN: not an executable file"
+    log "using $bin (FLEXVLN_BIN)"
+else
+    log "building flexvln (release)"
+    cargo build --release --locked
+    bin="${CARGO_TARGET_DIR:-target}/release/flexvln"
+fi
 
 # The embedding model of the Object Locator and ONNX Runtime; the local engine and its model.
 log "setting up the models (scripts/setup_models.sh, scripts/setup_llm.sh)"
@@ -36,9 +52,13 @@ log "checking the data (flexvln data check)"
 "$bin" data check --only connectivity,reverie | tail -n 1
 
 out="${FLEXVLN_OUT:-runs/quickstart-$(date +%Y%m%d-%H%M%S)}"
+case "$out" in /*) ;; *) [ -n "${FLEXVLN_OUT:-}" ] && out="$caller/$out" ;; esac
+# `DIR/` names the same run as `DIR`; without this the report would land inside it.
+while [ "${#out}" -gt 1 ] && [ "${out%/}" != "$out" ]; do out="${out%/}"; done
 echo "== FlexVLN on REVERIE val_unseen (ablation split, first $episodes episodes) with $config"
 "$bin" eval --config "$config" --limit "$episodes" --out "$out"
 
-# The HTML report (and report.md) of the run: metric tables, cost, latency, trajectory plots.
-"$bin" report "$out" --out "$out/report.html"
-echo "report: $out/report.html"
+# The HTML report (and its .md) of the run, beside it: `flexvln report` never writes into a
+# run directory. Metric tables, cost, latency, trajectory plots.
+"$bin" report "$out" --out "$out-report.html"
+echo "report: $out-report.html"

@@ -272,3 +272,66 @@ fn episodes_command_prints_the_loaded_episodes() {
     assert_eq!(lines[0]["reconstructed"], true);
     assert_eq!(lines[0]["goal"]["kind"], "end_panos");
 }
+
+/// `scripts/quickstart.sh`, the README's first command, with the test's binary and a loopback
+/// mock instead of the release build and SmolLM2 (the engine path has its own tests in
+/// engine.rs): the paths a newcomer types are taken from where they type them, a trailing
+/// slash does not put the report inside the run, and a second call with the same run
+/// directory fails without touching the first run or its report.
+#[ignore = "needs the shared data and the models: run scripts/test.sh"]
+#[test]
+fn the_quickstart_script_writes_its_report_beside_the_run_and_never_over_it() {
+    let data = shared_data();
+    let server = flexvln::llm::mock::MockServer::spawn(flexvln::llm::mock::MockConfig {
+        responder: flexvln::llm::mock::Responder::from_fn(crate::pipeline::polite),
+        ..Default::default()
+    })
+    .unwrap();
+    let caller = tempfile::tempdir().unwrap();
+    std::fs::write(
+        caller.path().join("exp.toml"),
+        format!(
+            "[llm.models.m]\nbase_url = \"{}\"\nmodel = \"mock-model\"\n\
+             [llm.roles]\nplanner = \"m\"\nverifier = \"m\"\narbiter = \"m\"\nlocator = \"m\"\nperception = \"m\"\n\
+             [llm.cache]\nmode = \"off\"\n[locator]\nranker = \"none\"\n\
+             [run]\ndataset = \"reverie\"\nsplit = \"val_unseen\"\nconcurrency = 2\n",
+            server.base_url()
+        ),
+    )
+    .unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/quickstart.sh");
+    let quickstart = || {
+        std::process::Command::new("bash")
+            .arg(&script)
+            .current_dir(caller.path())
+            .env("FLEXVLN_BIN", env!("CARGO_BIN_EXE_flexvln"))
+            .env("FLEXVLN_DATA", &data)
+            .env("FLEXVLN_QUICKSTART_CONFIG", "exp.toml")
+            .env("FLEXVLN_QUICKSTART_EPISODES", "2")
+            .env("FLEXVLN_OUT", "runs/qs/")
+            .output()
+            .unwrap()
+    };
+    let o = quickstart();
+    let (out, err) = (stdout(&o), stderr(&o));
+    assert!(o.status.success(), "quickstart failed:\n{out}\n{err}");
+    let run = caller.path().join("runs/qs");
+    let metrics: Value = serde_json::from_slice(&std::fs::read(run.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics["episodes"], 2, "{metrics}");
+    let page = caller.path().join("runs/qs-report.html");
+    assert!(out.contains(&format!("report: {}", page.display())), "{out}");
+    let html = std::fs::read(&page).unwrap();
+    assert!(caller.path().join("runs/qs-report.md").is_file());
+    assert!(!run.join("report.html").exists() && !run.join("report.md").exists());
+
+    let before = std::fs::read(run.join("episodes.jsonl")).unwrap();
+    let o = quickstart();
+    assert!(
+        !o.status.success(),
+        "a second quickstart into runs/qs succeeded:\n{}",
+        stdout(&o)
+    );
+    assert!(stderr(&o).contains("runs/qs"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(run.join("episodes.jsonl")).unwrap(), before);
+    assert_eq!(std::fs::read(&page).unwrap(), html);
+}
