@@ -507,6 +507,75 @@ fn concurrent_cache_writers_of_one_key_leave_one_valid_entry() {
     assert!(cache.get(&key).is_none());
 }
 
+/// Two processes that share a cache directory (two gateways here, each with its own claims)
+/// ask one request at the same time, and the endpoint answers each differently, as a batched
+/// local engine or a provider may: both must use the reply stored first, so that a run
+/// replays from the cache exactly as it ran. (Found on two SmolLM2 shards sharing a working
+/// directory: with "the last rename wins", a replayed episode's third prompt differed by a
+/// token from the one it had sent.)
+#[tokio::test]
+async fn two_processes_sharing_a_cache_use_the_reply_stored_first() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let served = Arc::new(AtomicUsize::new(0));
+    let n = served.clone();
+    let server = MockServer::spawn(MockConfig {
+        latency: Latency::Fixed(Duration::from_millis(300)),
+        responder: Responder::from_fn(move |_| format!("reply number {}", n.fetch_add(1, Ordering::SeqCst))),
+        ..Default::default()
+    })
+    .unwrap();
+    let shared = tempfile::tempdir().unwrap();
+    let cfg = config(&server, |_| {});
+    let process = || {
+        rig(
+            &cfg,
+            CacheMode::ReadWrite,
+            Some(shared.path()),
+            GatewayOptions::default(),
+        )
+    };
+    let (a, b) = (process(), process());
+    let (ra, rb) = tokio::join!(a.gw.chat(ask("the same question")), b.gw.chat(ask("the same question")));
+    let (ra, rb) = (ra.unwrap(), rb.unwrap());
+    assert_eq!(server.request_count(), 2, "both asked: processes share no claims");
+    assert!(!ra.cache_hit && !rb.cache_hit);
+    assert_eq!(ra.content, rb.content, "both use the reply stored first");
+    assert!(ra.content.starts_with("reply number "), "{}", ra.content);
+    // Both calls were made and are in each process's ledger.
+    assert_eq!(a.ledger.summary().total.calls + b.ledger.summary().total.calls, 2);
+    // A third process replays that reply without a call.
+    let c = process();
+    let rc = c.gw.chat(ask("the same question")).await.unwrap();
+    assert!(rc.cache_hit);
+    assert_eq!(rc.content, ra.content);
+    assert_eq!(server.request_count(), 2);
+}
+
+#[test]
+fn a_cache_entry_once_stored_is_never_replaced_and_a_damaged_one_is() {
+    use flexvln::llm::cache::{CacheEntry, Stored};
+    let dir = tempfile::tempdir().unwrap();
+    let (one, other) = (
+        ResponseCache::new(CacheMode::ReadWrite, dir.path()),
+        ResponseCache::new(CacheMode::ReadWrite, dir.path()),
+    );
+    let entry = |content: &str| CacheEntry {
+        key: "cd".repeat(32),
+        model: "m".into(),
+        content: content.into(),
+        usage: Default::default(),
+    };
+    assert_eq!(one.put(&entry("first")).unwrap(), Stored::Ours);
+    assert_eq!(other.put(&entry("first")).unwrap(), Stored::Ours, "the same reply");
+    assert_eq!(other.put(&entry("second")).unwrap(), Stored::Theirs(entry("first")));
+    assert_eq!(one.get(&"cd".repeat(32)).unwrap().content, "first");
+    let files = walk(dir.path());
+    assert_eq!(files.len(), 1, "no temporary files are left: {files:?}");
+    std::fs::write(&files[0], "{\"key\": \"cd").unwrap();
+    assert_eq!(other.put(&entry("third")).unwrap(), Stored::Ours);
+    assert_eq!(one.get(&"cd".repeat(32)).unwrap().content, "third");
+}
+
 #[tokio::test]
 async fn the_budget_stops_new_calls_and_lets_in_flight_ones_finish() {
     let server = MockServer::spawn(MockConfig {

@@ -5,9 +5,18 @@
 //! (images by content hash), temperature, max_tokens, response_format, the reply schema when
 //! there is one, the prompt-template hash, and the sample index when temperature > 0. Entries live at
 //! `<dir>/<key[0..2]>/<key>.json`. Only successful replies are stored; API keys and headers
-//! never are. A write goes to a unique temporary file in the same directory and is renamed
-//! into place, so a crash leaves no torn entry and concurrent writers of one key are safe
-//! (the last rename wins; both wrote the same reply).
+//! never are. A write goes to a unique temporary file in the same directory and is linked
+//! into place ([`crate::files::write_new`]), so a crash leaves no torn entry and an entry,
+//! once stored, is never replaced (a damaged one aside).
+//!
+//! **The first stored reply wins.** Processes that share the directory (shards, the parts of
+//! a run split while it goes, a sweep's runs) can ask the same request at the same time, and
+//! a provider or a batched local engine can answer it differently in each. The writer that
+//! finds the key already stored gets that entry back from [`ResponseCache::put`] and the
+//! gateway returns *it*, not its own reply: every process uses one reply per request, so a
+//! run replays from the cache exactly as it ran. (When "the last rename wins" was the rule,
+//! an episode of one shard could have used a reply the cache no longer held, and its replay
+//! sent other requests from there on.)
 //!
 //! In read-write mode, [`ResponseCache::lookup`] also makes identical calls that are in
 //! flight at the same time (two runs of a sweep asking the same question) cost one: the
@@ -19,9 +28,7 @@ use dashmap::DashMap;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use tokio::sync::Notify;
 
@@ -43,7 +50,6 @@ pub struct CacheEntry {
 pub struct ResponseCache {
     mode: CacheMode,
     dir: PathBuf,
-    seq: AtomicU64,
     /// Keys claimed by a call in flight, with what their waiters wait on.
     claims: Claims,
 }
@@ -106,7 +112,6 @@ impl ResponseCache {
         ResponseCache {
             mode,
             dir: dir.into(),
-            seq: AtomicU64::new(0),
             claims: Arc::default(),
         }
     }
@@ -174,26 +179,36 @@ impl ResponseCache {
         }
     }
 
-    /// Store a successful reply (read-write mode only).
-    pub fn put(&self, entry: &CacheEntry) -> std::io::Result<()> {
+    /// Store a successful reply (read-write mode only), unless the key is stored already:
+    /// then the stored entry is what the cache holds, and the caller is to use it (see the
+    /// module docs). A damaged stored entry is replaced.
+    pub fn put(&self, entry: &CacheEntry) -> std::io::Result<Stored> {
         if self.mode != CacheMode::ReadWrite {
-            return Ok(());
+            return Ok(Stored::Ours);
         }
         let path = self.path(&entry.key);
-        let dir = path.parent().unwrap_or(&self.dir);
-        std::fs::create_dir_all(dir)?;
-        let tmp = dir.join(format!(
-            ".{}.{}.{}.tmp",
-            entry.key,
-            std::process::id(),
-            self.seq.fetch_add(1, Ordering::Relaxed)
-        ));
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(&serde_json::to_vec(entry)?)?;
-        f.sync_all()?;
-        drop(f);
-        std::fs::rename(&tmp, &path).inspect_err(|_| {
-            let _ = std::fs::remove_file(&tmp);
-        })
+        std::fs::create_dir_all(path.parent().unwrap_or(&self.dir))?;
+        let bytes = serde_json::to_vec(entry)?;
+        match crate::files::write_new(&path, &bytes) {
+            Ok(()) => Ok(Stored::Ours),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => match self.get(&entry.key) {
+                Some(first) if first.content == entry.content => Ok(Stored::Ours),
+                Some(first) => Ok(Stored::Theirs(first)),
+                None => {
+                    crate::files::write_atomic(&path, &bytes)?;
+                    Ok(Stored::Ours)
+                }
+            },
+            Err(e) => Err(e),
+        }
     }
+}
+
+/// What [`ResponseCache::put`] left stored for a key.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Stored {
+    /// The caller's reply (or, outside read-write mode, nothing: the caller's reply stands).
+    Ours,
+    /// Another writer stored the key first with another reply; use this one.
+    Theirs(CacheEntry),
 }

@@ -439,14 +439,25 @@ impl Gateway {
                     let cost = m
                         .cfg
                         .cost_usd(usage.prompt_tokens, usage.cached_tokens, usage.completion_tokens);
-                    if let Err(e) = inner.cache.put(&CacheEntry {
+                    // Another process that shares the cache may have stored this request's
+                    // reply meanwhile: then its reply is the one to use (cache.rs, "the first
+                    // stored reply wins"). The call was still made and is paid for.
+                    let content = match inner.cache.put(&CacheEntry {
                         key,
                         model: m.cfg.model.clone(),
                         content: content.clone(),
                         usage,
                     }) {
-                        tracing::warn!(dir = %inner.cache.dir().display(), "cannot write the response cache: {e}");
-                    }
+                        Ok(cache::Stored::Ours) => content,
+                        Ok(cache::Stored::Theirs(first)) => {
+                            tracing::debug!(role = %record.role, "another process stored this request's reply first: using it");
+                            first.content
+                        }
+                        Err(e) => {
+                            tracing::warn!(dir = %inner.cache.dir().display(), "cannot write the response cache: {e}");
+                            content
+                        }
+                    };
                     record.prompt_tokens = usage.prompt_tokens;
                     record.completion_tokens = usage.completion_tokens;
                     record.cached_tokens = usage.cached_tokens;
