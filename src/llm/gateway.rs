@@ -442,20 +442,21 @@ impl Gateway {
                     // Another process that shares the cache may have stored this request's
                     // reply meanwhile: then its reply is the one to use (cache.rs, "the first
                     // stored reply wins"). The call was still made and is paid for.
-                    let content = match inner.cache.put(&CacheEntry {
+                    let entry = CacheEntry {
                         key,
                         model: m.cfg.model.clone(),
-                        content: content.clone(),
+                        content,
                         usage,
-                    }) {
-                        Ok(cache::Stored::Ours) => content,
+                    };
+                    let content = match inner.cache.put(&entry) {
+                        Ok(cache::Stored::Ours) => entry.content,
                         Ok(cache::Stored::Theirs(first)) => {
                             tracing::debug!(role = %record.role, "another process stored this request's reply first: using it");
                             first.content
                         }
                         Err(e) => {
                             tracing::warn!(dir = %inner.cache.dir().display(), "cannot write the response cache: {e}");
-                            content
+                            entry.content
                         }
                     };
                     record.prompt_tokens = usage.prompt_tokens;
